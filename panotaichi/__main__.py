@@ -1,0 +1,3 @@
+from panotaichi.cli import main
+
+raise SystemExit(main())

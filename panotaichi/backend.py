@@ -1,0 +1,121 @@
+"""Taichi, initialised once, and the one thread that launches every Taichi kernel.
+
+Taichi is not thread-safe. Every launch goes through `launch(fn, ...)`: called from the owner
+thread it runs `fn` at once; called from any other thread (a pipeline stage, the autograd engine)
+it hands `fn` to the owner and waits for the result, re-raising its exception.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import threading
+from concurrent.futures import Future
+from dataclasses import dataclass
+
+ARCHES = ("auto", "cpu", "cuda", "vulkan")
+
+
+@dataclass(frozen=True)
+class BackendInfo:
+    arch: str  # the arch Taichi runs on: "cpu", "cuda" or "vulkan"
+    threads: int  # CPU threads Taichi may use
+    device: str  # a readable name of the device
+
+
+_lock = threading.Lock()
+_info: BackendInfo | None = None
+_owner: threading.Thread | None = None
+_jobs: "queue.SimpleQueue[tuple]" = queue.SimpleQueue()
+
+
+def _owner_loop() -> None:
+    while True:
+        fn, args, kwargs, fut = _jobs.get()
+        if fut.set_running_or_notify_cancel():
+            try:
+                fut.set_result(fn(*args, **kwargs))
+            except BaseException as e:  # handed back to the caller, which re-raises
+                fut.set_exception(e)
+
+
+def launch(fn, *args, **kwargs):
+    """Run fn(*args, **kwargs) on the Taichi owner thread and return its result."""
+    if _owner is None:
+        init()
+    if threading.current_thread() is _owner:
+        return fn(*args, **kwargs)
+    fut: Future = Future()
+    _jobs.put((fn, args, kwargs, fut))
+    return fut.result()
+
+
+def _ti_init(arch: str, threads: int, offline_cache: bool, debug: bool) -> BackendInfo:
+    import taichi as ti
+
+    common = dict(
+        offline_cache=offline_cache,
+        cpu_max_num_threads=threads,
+        debug=debug,
+        log_level=ti.WARN,
+        default_fp=ti.f32,
+        default_ip=ti.i32,
+    )
+    if arch == "cpu":
+        ti.init(arch=ti.cpu, **common)
+    elif arch == "cuda":
+        ti.init(arch=ti.cuda, **common)
+    elif arch == "vulkan":
+        ti.init(arch=ti.vulkan, **common)
+    else:  # auto: Taichi tries CUDA, then Vulkan/Metal, and falls back to the CPU
+        ti.init(arch=ti.gpu, **common)
+    got = ti.lang.impl.current_cfg().arch
+    name = {ti.x64: "cpu", ti.arm64: "cpu", ti.cuda: "cuda", ti.vulkan: "vulkan"}.get(got, str(got))
+    if arch not in ("auto", name):
+        raise RuntimeError(f"Taichi could not start on arch={arch} (got {name})")
+    device = f"{os.cpu_count()} CPU threads" if name == "cpu" else name
+    if name == "cuda":
+        try:
+            import torch
+
+            device = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cuda"
+        except Exception:
+            device = "cuda"
+    return BackendInfo(arch=name, threads=threads, device=device)
+
+
+def init(arch: str = "auto", threads: int | None = None, offline_cache: bool = True,
+         debug: bool = False, torch_threads: int | None = 1) -> BackendInfo:
+    """Initialise Taichi on `arch` (one of ARCHES) once per process; later calls return the same.
+
+    threads: CPU threads for Taichi (default: all cores). torch_threads: intra-op threads for
+    torch; 1 by default because torch's own pool fights Taichi's for the same cores (a sort of
+    150k keys went from 4 ms to 190 ms with two torch threads beside Taichi on 2 cores).
+    """
+    global _info, _owner
+    if arch not in ARCHES:
+        raise ValueError(f"arch must be one of {ARCHES}, not {arch!r}")
+    with _lock:
+        if _info is not None:
+            if arch not in ("auto", _info.arch):
+                raise RuntimeError(f"Taichi already runs on {_info.arch}; cannot switch to {arch}")
+            return _info
+        if torch_threads:
+            import torch
+
+            torch.set_num_threads(torch_threads)
+        threads = threads or os.cpu_count() or 1
+        _owner = threading.Thread(target=_owner_loop, name="taichi-owner", daemon=True)
+        _owner.start()
+        _info = launch(_ti_init, arch, threads, offline_cache, debug)
+        return _info
+
+
+def info() -> BackendInfo:
+    """The running backend; initialises the default one on first use."""
+    return _info if _info is not None else init()
+
+
+def torch_device() -> str:
+    """The torch device that tensors handed to the kernels should live on."""
+    return "cuda" if info().arch == "cuda" else "cpu"

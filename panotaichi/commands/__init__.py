@@ -1,0 +1,1 @@
+"""Subcommands of the `panotaichi` CLI, one module each (see panotaichi.cli)."""

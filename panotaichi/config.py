@@ -1,0 +1,254 @@
+"""Configuration in one typed place: frozen dataclasses per stage, dataset presets, overrides.
+
+Precedence, lowest first: the defaults below, the dataset preset, a TOML file (--config FILE),
+then command-line overrides (`--set section.field=value` and the dedicated options).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+from panotaichi.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    arch: str = "auto"  # auto | cpu | cuda | vulkan
+    threads: int = 0  # Taichi CPU threads; 0 = all cores
+    torch_threads: int = 1  # see backend.init for why 1
+    offline_cache: bool = True
+
+
+@dataclass(frozen=True)
+class ReaderConfig:
+    format: str = "auto"  # auto | replica | tum | 7scenes | scannet | mcap
+    start: int = 0
+    stride: int = 1
+    max_frames: int = 0  # 0 = all
+    size: str = ""  # "WxH" to resize; empty = native
+    scale: float = 1.0  # alternative to size
+    skip_bad_frames: bool = False
+    prefetch: int = 4  # frames decoded ahead in the background
+    replica_center_fix: bool = False  # cx,cy -= 0.5 (see shared/data/README.md)
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    max_gaussians: int = 4_000_000
+    init_opacity: float = 0.5
+    init_subsample: int = 1  # one Gaussian per `init_subsample`-th valid pixel in each axis
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    iterations: int = 40
+    lr_rotation: float = 4e-4
+    lr_translation: float = 2e-3
+    color_weight: float = 0.5  # loss = L1 depth + color_weight * L1 colour
+    silhouette_threshold: float = 0.99
+    early_stop: bool = True
+    early_stop_patience: int = 10
+    early_stop_rel_tol: float = 1e-4
+
+
+@dataclass(frozen=True)
+class DensifyConfig:
+    silhouette_threshold: float = 0.5
+    depth_error_factor: float = 50.0  # x median depth error
+
+
+@dataclass(frozen=True)
+class MappingConfig:
+    iterations: int = 60
+    keyframe_every: int = 5
+    window: int = 24  # frames optimised per mapping step (current + best-overlap keyframes)
+    ssim_weight: float = 0.2
+    color_weight: float = 0.5
+    depth_weight: float = 1.0
+    lr_means: float = 1e-4
+    lr_colors: float = 2.5e-3
+    lr_log_radius: float = 1e-3
+    lr_opacity: float = 5e-2
+    prune_opacity: float = 0.005
+    prune_every: int = 20  # mapping iterations
+    prune_max_radius_frac: float = 0.1  # of scene extent
+
+
+@dataclass(frozen=True)
+class PanopticConfig:
+    enabled: bool = True
+    num_regions: int = 64  # N
+    hidden: int = 64  # H
+    weight_color: float = 1.0  # lambda_1 .. lambda_5 of Eq. 14
+    weight_depth: float = 1.0
+    weight_ce: float = 1.0
+    weight_dice: float = 1.0
+    weight_focal: float = 20.0
+    warmup_iterations: int = 100
+    warmup_frames: int = 5
+    lr_semantic: float = 5e-3
+    lr_head: float = 1e-3
+    confidence_threshold: float = 0.5
+    overlap_threshold: float = 0.8
+
+
+@dataclass(frozen=True)
+class STLConfig:
+    enabled: bool = True
+    frames: int = 4  # T
+    voxel_size: float = 0.05  # S_n, metres
+    persistent: bool = False  # a voxel memory over the whole sequence
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    sequential: bool = False
+    queue_size: int = 2
+    checkpoint_every: int = 25  # frames
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    enabled: bool = True
+    map_points_every: int = 10  # frames
+    spawn: bool = False
+    connect: str = ""  # address of a running viewer; empty = none
+    mcap: str = ""  # also write an MCAP here
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    eval_every: int = 1
+
+
+@dataclass(frozen=True)
+class Config:
+    backend: BackendConfig = field(default_factory=BackendConfig)
+    reader: ReaderConfig = field(default_factory=ReaderConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    densify: DensifyConfig = field(default_factory=DensifyConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    panoptic: PanopticConfig = field(default_factory=PanopticConfig)
+    stl: STLConfig = field(default_factory=STLConfig)
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    record: RecordConfig = field(default_factory=RecordConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# Per-dataset presets (SplaTAM's settings where it has them).
+PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    "replica": {"tracking": {"iterations": 40}, "mapping": {"iterations": 60}},
+    "synthetic": {"tracking": {"iterations": 40}, "mapping": {"iterations": 60}},
+    "tum": {
+        "tracking": {"iterations": 200, "lr_rotation": 2e-3, "lr_translation": 2e-3},
+        "mapping": {"iterations": 30},
+    },
+    "7scenes": {
+        "tracking": {"iterations": 200, "lr_rotation": 2e-3, "lr_translation": 2e-3},
+        "mapping": {"iterations": 30},
+    },
+    "scannet": {
+        "tracking": {"iterations": 200, "lr_rotation": 2e-3, "lr_translation": 2e-3},
+        "mapping": {"iterations": 30},
+    },
+    "mcap": {},
+}
+
+
+def _coerce(value: Any, like: Any, where: str) -> Any:
+    """Convert a TOML or command-line value to the type of the default `like`."""
+    try:
+        if isinstance(like, bool):
+            if isinstance(value, str):
+                low = value.strip().lower()
+                if low in ("1", "true", "yes", "on"):
+                    return True
+                if low in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError(value)
+            return bool(value)
+        if isinstance(like, int):
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError(value)
+            return int(value)
+        if isinstance(like, float):
+            return float(value)
+        return str(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{where}: expected {type(like).__name__}, got {value!r}") from None
+
+
+def apply_overrides(cfg: Config, overrides: dict[str, dict[str, Any]], source: str = "override") -> Config:
+    """Return cfg with {section: {field: value}} applied; unknown names are ConfigErrors."""
+    sections = {f.name: f for f in fields(cfg)}
+    new = {}
+    for sec, values in overrides.items():
+        if sec not in sections:
+            raise ConfigError(f"{source}: unknown section [{sec}] (known: {', '.join(sections)})")
+        if not isinstance(values, dict):
+            raise ConfigError(f"{source}: [{sec}] must be a table")
+        current = new.get(sec, getattr(cfg, sec))
+        known = {f.name for f in fields(current)}
+        changes = {}
+        for k, v in values.items():
+            if k not in known:
+                raise ConfigError(f"{source}: unknown option {sec}.{k} (known: {', '.join(sorted(known))})")
+            changes[k] = _coerce(v, getattr(current, k), f"{source}: {sec}.{k}")
+        new[sec] = replace(current, **changes)
+    return replace(cfg, **new)
+
+
+def parse_set(items: list[str]) -> dict[str, dict[str, str]]:
+    """['tracking.iterations=100', ...] -> {'tracking': {'iterations': '100'}}."""
+    out: dict[str, dict[str, str]] = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        sec, dot, name = key.strip().partition(".")
+        if not sep or not dot or not name:
+            raise ConfigError(f"--set {item!r}: expected section.field=value")
+        out.setdefault(sec, {})[name] = value
+    return out
+
+
+def load_config(path: str | Path | None = None, preset: str | None = None,
+                overrides: dict[str, dict[str, Any]] | None = None) -> Config:
+    """Defaults <- preset <- TOML file <- overrides."""
+    cfg = Config()
+    if preset:
+        cfg = apply_overrides(cfg, PRESETS.get(preset, {}), f"preset {preset}")
+    if path:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError("config file not found", p)
+        try:
+            data = tomllib.loads(p.read_text())
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"not valid TOML: {e}", p) from None
+        cfg = apply_overrides(cfg, data, str(p))
+    if overrides:
+        cfg = apply_overrides(cfg, overrides)
+    return cfg
+
+
+def save_config(cfg: Config, path: str | Path) -> None:
+    """Write cfg as TOML (flat tables of scalars, so no TOML writer is needed)."""
+    lines = []
+    for sec, values in cfg.to_dict().items():
+        lines.append(f"[{sec}]")
+        for k, v in values.items():
+            if isinstance(v, bool):
+                lines.append(f"{k} = {'true' if v else 'false'}")
+            elif isinstance(v, (int, float)):
+                lines.append(f"{k} = {v!r}")
+            else:
+                lines.append(f"{k} = {str(v)!r}".replace("'", '"'))
+        lines.append("")
+    Path(path).write_text("\n".join(lines))

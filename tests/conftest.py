@@ -1,0 +1,46 @@
+"""Test set-up: Taichi on the CPU, the opt-in slow marker, paths to the shared data."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+# CI clones main into a fresh folder with a copy of shared/ beside it.
+SHARED_DATA = Path(os.environ.get("PANOTAICHI_SHARED_DATA", ROOT.parent / "shared" / "data"))
+
+
+def pytest_addoption(parser):
+    parser.addoption("--runslow", action="store_true", default=False, help="run tests marked slow")
+
+
+def pytest_collection_modifyitems(config, items):
+    if config.getoption("--runslow") or os.environ.get("PANOTAICHI_SLOW") == "1":
+        return
+    skip = pytest.mark.skip(reason="slow: opt in with --runslow or PANOTAICHI_SLOW=1")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _taichi_cpu():
+    """Every test runs on the CPU backend, as CI has no GPU."""
+    from panotaichi import backend
+
+    backend.init(arch=os.environ.get("PANOTAICHI_TEST_ARCH", "cpu"))
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    return SHARED_DATA
+
+
+def require_shared(*parts: str) -> Path:
+    """Path under shared/data, or skip the test with the reason when it is not there."""
+    p = SHARED_DATA.joinpath(*parts)
+    if not p.exists():
+        pytest.skip(f"shared data not present: {p}")
+    return p
