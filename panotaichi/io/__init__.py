@@ -1,0 +1,1 @@
+"""Input and output of scenes and labels (see FORMATS.md)."""
