@@ -1,0 +1,49 @@
+"""Constants of the pinned splatting math and the frozen config that keys every compiled kernel.
+
+The constants are the 3DGS conventions (issue 3); the tests check the kernels against the dense
+twin (reference.py), which reads the same constants, so a change here changes both.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+NEAR = 0.01  # a Gaussian renders only when its camera-frame z > NEAR
+ALPHA_MAX = 0.99  # alpha is clamped here so that 1 - alpha never reaches 0 (backward divides by it)
+ALPHA_MIN = 1.0 / 255.0  # a pair with alpha below this contributes nothing (8-bit invisible)
+T_MIN = 1e-4  # a pixel stops before the Gaussian that would bring T below this
+LOG_255 = math.log(255.0)  # culling radius r2d*sqrt(2*ln(255*o)) = r2d*sqrt(2*(ln o + LOG_255))
+# The culling radius is grown by this relative margin (plus CULL_PAD pixels) so that rounding in
+# sqrt/exp never drops a pixel whose alpha is >= ALPHA_MIN; the kernels still test alpha exactly.
+CULL_MARGIN = 1e-4
+CULL_PAD = 1e-3
+
+TILE = 16  # tile side in pixels: 256 threads per GPU block, a 1 KiB float plane per CPU tile
+LAYERS = ("both", "color", "semantic")
+
+
+@dataclass(frozen=True)
+class KernelConfig:
+    """Everything a compiled kernel specialises on; one compiled set per distinct value.
+
+    dtype: "f32" or "f64" (float64 is for gradcheck). gpu: the per-pixel SIMT path instead of the
+    CPU per-Gaussian path. color / semantic: which layers are rendered (the other is compiled out).
+    grad_appearance: backward also writes rgb/opacity/sem/sem_opacity/radius gradients; tracking
+    needs only the geometric ones (u, v, z), so it compiles them out.
+    """
+
+    dtype: str = "f32"
+    gpu: bool = False
+    color: bool = True
+    semantic: bool = True
+    grad_appearance: bool = True
+    tile: int = TILE
+
+
+@dataclass(frozen=True)
+class RenderOptions:
+    """Keyword options of `render`. layers: "both" | "color" | "semantic"."""
+
+    layers: str = "both"
+    tile: int = TILE
