@@ -1,0 +1,170 @@
+"""A scene as the rest of panotaichi sees it: sliced, resized, labelled frames, decoded ahead."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from panotaichi.config import ReaderConfig
+from panotaichi.errors import ConfigError, InputError
+from panotaichi.io.images import resize_color, resize_nearest
+from panotaichi.io.labels import PanopticFolder
+from panotaichi.io.layouts import Entry, Source
+from panotaichi.io.prefetch import Prefetcher
+from panotaichi.types import Category, Frame, Intrinsics, PanopticLabels
+
+log = logging.getLogger(__name__)
+
+PRED_DIR = "panoptic_pred"
+GT_DIR = "panoptic_gt"
+
+
+def output_size(native: Intrinsics, cfg: ReaderConfig) -> tuple[int, int]:
+    """(width, height) the frames are resized to: --size WxH, else --scale, else native."""
+    if cfg.size:
+        w, sep, h = cfg.size.lower().partition("x")
+        try:
+            width, height = int(w), int(h)
+        except ValueError:
+            width = height = 0
+        if not sep or width <= 0 or height <= 0:
+            raise ConfigError(f"--size {cfg.size!r}: expected WxH with positive integers, e.g. 320x240")
+        return width, height
+    if cfg.scale <= 0:
+        raise ConfigError(f"--scale {cfg.scale}: must be positive")
+    if cfg.scale == 1.0:
+        return native.width, native.height
+    return max(1, round(native.width * cfg.scale)), max(1, round(native.height * cfg.scale))
+
+
+class Scene:
+    """The frames of one scene after --start/--stride/--max-frames, at the output size.
+
+    `len(scene)` frames; `scene.frame(i)` decodes frame i (0 <= i < len) now; iterating decodes
+    `cfg.prefetch` frames ahead on a background thread. Under `skip_bad_frames`, iteration skips
+    a frame whose files are bad with a warning and counts it in `scene.skipped` (its index is
+    then missing from the sequence); otherwise the InputError stops it.
+    """
+
+    def __init__(self, source: Source, cfg: ReaderConfig):
+        if cfg.start < 0 or cfg.stride < 1 or cfg.max_frames < 0:
+            raise ConfigError(f"reader: need start >= 0, stride >= 1, max_frames >= 0 "
+                              f"(got {cfg.start}, {cfg.stride}, {cfg.max_frames})")
+        self._src = source
+        self.cfg = cfg
+        self.layout = source.layout
+        self.root = source.root
+        n_all = len(source.entries)
+        if cfg.start >= n_all:
+            raise ConfigError(f"--start {cfg.start} is past the last frame ({n_all} frames in {source.root})")
+        entries = source.entries[cfg.start::cfg.stride]
+        self.entries: list[Entry] = entries[:cfg.max_frames] if cfg.max_frames else entries
+        self.native_frames = n_all
+        self.native_intrinsics = source.intrinsics
+        w, h = output_size(source.intrinsics, cfg)
+        self.intrinsics = source.intrinsics.resized(w, h) if (w, h) != (source.intrinsics.width,
+                                                                        source.intrinsics.height) else source.intrinsics
+        self.has_poses = source.has_poses
+        self._pred, self._pred_stems = self._labels(PRED_DIR)
+        self._gt, self._gt_stems = self._labels(GT_DIR)
+        self.has_pseudo_labels = self._pred is not None
+        self.has_gt_labels = self._gt is not None
+        # The label set the map learns (pseudo-labels); ground truth's when there are none.
+        folder = self._pred or self._gt
+        self.categories: dict[int, Category] | None = None if folder is None else folder.categories
+        self.skipped = 0
+        self._open: set[Prefetcher] = set()
+
+    def _labels(self, sub: str) -> tuple[PanopticFolder | None, set[str]]:
+        folder = self.root / sub
+        if not folder.is_dir():
+            return None, set()
+        labels = PanopticFolder(folder)
+        return labels, set(labels.names())
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def index_of(self, name: str) -> int:
+        """Position of the frame named `name` (e.g. "frame000012") in the sliced sequence."""
+        for i, e in enumerate(self.entries):
+            if e.name == name:
+                return i
+        raise KeyError(name)
+
+    # ---------------------------------------------------------------- decoding one frame
+
+    def _load_labels(self, folder: PanopticFolder | None, stems: set[str], e: Entry,
+                     native: tuple[int, int]) -> PanopticLabels | None:
+        if folder is None or e.name not in stems:
+            return None  # this frame is not annotated
+        lab = folder.load(e.name)
+        h, w = lab.ids.shape
+        # Labels may come at another resolution (ScanNet's colour size); the same aspect is required.
+        if abs(w / h - native[0] / native[1]) > 0.01 * native[0] / native[1]:
+            raise InputError(f"label image is {w}x{h}, which does not fit frames of {native[0]}x{native[1]}",
+                             folder.folder / f"{e.name}.png")
+        lab.ids = resize_nearest(lab.ids, self.intrinsics.width, self.intrinsics.height)
+        return lab
+
+    def frame(self, i: int) -> Frame:
+        """Decode frame i of the sliced sequence; InputError when one of its files is bad."""
+        if not 0 <= i < len(self.entries):
+            raise IndexError(f"frame {i} out of range (scene has {len(self.entries)})")
+        e = self.entries[i]
+        color, depth, pose = self._src.load(e)
+        native = (color.shape[1], color.shape[0])
+        W, H = self.intrinsics.width, self.intrinsics.height
+        return Frame(
+            index=i, frame_id=e.frame_id, timestamp=e.timestamp, name=e.name,
+            color=resize_color(color, W, H),
+            depth=np.ascontiguousarray(resize_nearest(depth, W, H), dtype=np.float32),
+            intrinsics=self.intrinsics, pose_gt=pose,
+            pseudo_labels=self._load_labels(self._pred, self._pred_stems, e, native),
+            gt_labels=self._load_labels(self._gt, self._gt_stems, e, native),
+        )
+
+    # ---------------------------------------------------------------- streaming
+
+    def __iter__(self):
+        pf = Prefetcher(self.frame, range(len(self.entries)), self.cfg.prefetch, recoverable=InputError)
+        self._open.add(pf)
+        try:
+            for i, frame, err in pf:
+                if err is None:
+                    yield frame
+                elif self.cfg.skip_bad_frames and isinstance(err, InputError):
+                    self.skipped += 1
+                    log.warning("skipping frame %s (%d skipped so far): %s", self.entries[i].name, self.skipped, err)
+                else:
+                    raise err
+        finally:
+            pf.close()
+            self._open.discard(pf)
+
+    def depth_range(self, samples: int = 5) -> tuple[float, float] | None:
+        """(min, max) valid depth in metres over `samples` frames spread over the sequence; None if all invalid."""
+        picks = np.unique(np.linspace(0, len(self) - 1, min(samples, len(self))).round().astype(int))
+        lo, hi = np.inf, -np.inf
+        for i in picks:
+            d = self.frame(int(i)).depth
+            valid = d[d > 0]
+            if valid.size:
+                lo, hi = min(lo, float(valid.min())), max(hi, float(valid.max()))
+        return None if lo > hi else (lo, hi)
+
+    def close(self) -> None:
+        """Stop any prefetch thread still running and release the source."""
+        for pf in list(self._open):
+            pf.close()
+        self._open.clear()
+        self._src.close()
+
+    def __enter__(self) -> "Scene":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+

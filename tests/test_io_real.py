@@ -1,0 +1,73 @@
+"""Readers on the real scenes of shared/data: intrinsics, depth units, pose conventions."""
+
+import numpy as np
+import pytest
+
+from panotaichi.config import ReaderConfig
+from panotaichi.geometry import invert_pose
+from panotaichi.io import detect_layout, open_scene
+from tests.conftest import require_shared
+
+
+def reprojection_error(fa, fb) -> float:
+    """Median relative depth error of frame a's depth points moved into frame b by the GT poses."""
+    K = fa.intrinsics.K
+    H, W = fb.depth.shape
+    v, u = np.nonzero(fa.depth > 0)
+    z = fa.depth[v, u].astype(np.float64)
+    cam_a = np.linalg.inv(K) @ np.stack([u * z, v * z, z])  # (3,N)
+    world = fa.pose_gt[:3, :3] @ cam_a + fa.pose_gt[:3, 3:]
+    w2b = invert_pose(fb.pose_gt)
+    cam_b = w2b[:3, :3] @ world + w2b[:3, 3:]
+    front = cam_b[2] > 0.05
+    uvw = K @ cam_b[:, front]
+    ub = np.round(uvw[0] / uvw[2]).astype(int)
+    vb = np.round(uvw[1] / uvw[2]).astype(int)
+    inside = (ub >= 0) & (ub < W) & (vb >= 0) & (vb < H)
+    zb = cam_b[2, front][inside]
+    measured = fb.depth[vb[inside], ub[inside]]
+    ok = measured > 0
+    assert ok.sum() > 0.2 * len(z), "too little overlap to test the poses"
+    return float(np.median(np.abs(zb[ok] - measured[ok]) / measured[ok]))
+
+
+def test_7scenes_redkitchen():
+    root = require_shared("7scenes-redkitchen")
+    assert detect_layout(root) == "7scenes"
+    scene = open_scene(root, ReaderConfig())
+    assert len(scene) == 400 and scene.layout == "7scenes" and scene.has_poses
+    K = scene.intrinsics
+    assert (K.fx, K.fy, K.cx, K.cy, K.width, K.height) == (585, 585, 320, 240, 640, 480)
+    f0, f10 = scene.frame(0), scene.frame(10)
+    assert f0.color.dtype == np.uint8 and f0.color.shape == (480, 640, 3)
+    assert f0.depth.dtype == np.float32 and f0.depth.shape == (480, 640)
+    valid = f0.depth[f0.depth > 0]
+    assert 0.5 < np.median(valid) < 4.0 and valid.max() < 10.0  # metres, not millimetres
+    assert f10.frame_id == 10 and f10.timestamp == 10.0 and f10.name == "frame-000010"
+    # Depth-to-depth, since colour and depth are not perfectly registered on 7-Scenes.
+    assert reprojection_error(f0, f10) < 0.02
+    if (root / "panoptic_pred").is_dir():
+        assert scene.has_pseudo_labels and not scene.has_gt_labels and scene.categories
+        assert f0.pseudo_labels.ids.shape == (480, 640)
+
+
+def test_replica_office0_sample():
+    root = require_shared("replica-office0-sample", "office0")
+    scene = open_scene(root, ReaderConfig())
+    assert scene.layout == "replica" and len(scene) == 4 and scene.has_poses
+    K = scene.intrinsics  # from the parent's cam_params.json
+    assert (K.fx, K.fy, K.cx, K.cy, K.width, K.height) == (600, 600, 599.5, 339.5, 1200, 680)
+    fixed = open_scene(root, ReaderConfig(replica_center_fix=True)).intrinsics
+    assert (fixed.cx, fixed.cy) == (599.0, 339.0)
+    first, last = scene.frame(0), scene.frame(len(scene) - 1)
+    assert 0.3 < np.median(first.depth[first.depth > 0]) < 6.0
+    assert reprojection_error(first, last) < 0.02
+
+
+def test_resize_real_frame_keeps_geometry():
+    root = require_shared("replica-office0-sample", "office0")
+    scene = open_scene(root, ReaderConfig(size="300x170"))
+    assert scene.intrinsics.width == 300 and scene.intrinsics.fx == pytest.approx(150.0)
+    first, last = scene.frame(0), scene.frame(3)
+    assert first.color.shape == (170, 300, 3) and first.depth.shape == (170, 300)
+    assert reprojection_error(first, last) < 0.02
