@@ -1,0 +1,548 @@
+"""The metrics panotaichi is scored by, in numpy: trajectory, image, depth and panoptic.
+
+Trajectory: ATE RMSE after an SE(3) Umeyama alignment (no scale), and unaligned.
+Images: PSNR and SSIM (Wang et al. 2004: Gaussian window 11, sigma 1.5, K1 = 0.01, K2 = 0.03)
+over [0, 1] images; depth L1 over the pixels with valid ground-truth depth.
+Labels: mIoU from one confusion matrix over all pixels; PQ/SQ/RQ as panopticapi computes them
+(per-frame matching), the scene-level PQ (one matching over the whole sequence) and the
+cross-view id consistency of instance ids.
+
+Streaming: the accumulators take one frame at a time and keep only per-class or per-segment
+counts, never the frames themselves.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import cv2
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from panotaichi.types import Category, PanopticLabels
+
+# ---------------------------------------------------------------------------------------------
+# Trajectory
+
+
+def associate(t_est: np.ndarray, t_ref: np.ndarray, max_diff: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """Pair each estimated timestamp with the nearest reference timestamp within `max_diff`.
+
+    t_est (N,), t_ref (M,) in the same unit. Returns index arrays (idx_est, idx_ref) of equal
+    length, in the order of t_est. A reference stamp is used at most once: when several
+    estimates pick it, the closest keeps it (so duplicated poses never inflate the count).
+    max_diff = 0 asks for exact matches.
+    """
+    t_est = np.asarray(t_est, dtype=np.float64)
+    t_ref = np.asarray(t_ref, dtype=np.float64)
+    if len(t_est) == 0 or len(t_ref) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    order = np.argsort(t_ref, kind="stable")
+    sorted_ref = t_ref[order]
+    hi = np.clip(np.searchsorted(sorted_ref, t_est), 0, len(sorted_ref) - 1)
+    lo = np.clip(hi - 1, 0, len(sorted_ref) - 1)
+    pick = np.where(np.abs(sorted_ref[lo] - t_est) <= np.abs(sorted_ref[hi] - t_est), lo, hi)
+    diff = np.abs(sorted_ref[pick] - t_est)
+    cand = np.nonzero(diff <= max_diff)[0]
+    # Closest first, then keep the first claim on each reference stamp.
+    cand = cand[np.argsort(diff[cand], kind="stable")]
+    _, first = np.unique(pick[cand], return_index=True)
+    keep = np.sort(cand[first])
+    return keep, order[pick[keep]]
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
+    """Least-squares similarity (R, t, s) with dst ~ s R src + t (Umeyama 1991).
+
+    src, dst (N,3). Without scale s = 1, which is the SE(3) (Horn) alignment ATE uses.
+    """
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3 or len(src) == 0:
+        raise ValueError(f"umeyama needs two (N,3) arrays of equal shape, got {src.shape} and {dst.shape}")
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src - mu_s, dst - mu_d
+    cov = xd.T @ xs / len(src)
+    U, D, Vt = np.linalg.svd(cov)
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:  # reflection -> proper rotation
+        S[2, 2] = -1.0
+    R = U @ S @ Vt
+    s = float(np.trace(np.diag(D) @ S) / np.mean(np.sum(xs**2, 1))) if with_scale else 1.0
+    t = mu_d - s * R @ mu_s
+    return R, t, s
+
+
+def ate_rmse(est_positions: np.ndarray, ref_positions: np.ndarray, align: bool = True) -> float:
+    """Root mean square of the position error, in the unit of the inputs.
+
+    est_positions, ref_positions (N,3), already associated. With `align`, est is first moved by
+    the SE(3) that best fits it onto ref (what `evo_ape tum REF EST -a` does).
+    """
+    est = np.asarray(est_positions, dtype=np.float64)
+    ref = np.asarray(ref_positions, dtype=np.float64)
+    if align:
+        R, t, _ = umeyama(est, ref)
+        est = est @ R.T + t
+    return float(np.sqrt(np.mean(np.sum((est - ref) ** 2, axis=1))))
+
+
+def trajectory_errors(t_est, poses_est, t_ref, poses_ref, max_diff: float = 0.01) -> dict:
+    """ATE of an estimated trajectory against a reference, associated by timestamp.
+
+    poses (N,4,4) camera-to-world. Returns {"ate_rmse_cm", "ate_rmse_unaligned_cm", "pairs"};
+    ValueError when no timestamps match.
+    """
+    ie, ir = associate(t_est, t_ref, max_diff)
+    if len(ie) == 0:
+        raise ValueError(f"no estimated timestamp lies within {max_diff} of a reference timestamp")
+    pe = np.asarray(poses_est)[ie, :3, 3]
+    pr = np.asarray(poses_ref)[ir, :3, 3]
+    return {
+        "ate_rmse_cm": 100.0 * ate_rmse(pe, pr, align=True),
+        "ate_rmse_unaligned_cm": 100.0 * ate_rmse(pe, pr, align=False),
+        "pairs": int(len(ie)),
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# Images and depth
+
+
+def psnr(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Peak signal-to-noise ratio in dB of images in [0, 1].
+
+    pred, gt (H,W) or (H,W,C); mask (H,W) bool selects the pixels scored (all channels).
+    Identical images give +inf.
+    """
+    diff2 = (np.asarray(pred, np.float64) - np.asarray(gt, np.float64)) ** 2
+    if mask is not None:
+        diff2 = diff2[np.asarray(mask, bool)]
+    if diff2.size == 0:
+        raise ValueError("psnr: no pixels to score")
+    mse = float(diff2.mean())
+    return float("inf") if mse == 0.0 else float(-10.0 * np.log10(mse))
+
+
+SSIM_WINDOW = 11
+SSIM_SIGMA = 1.5
+
+
+def ssim(pred: np.ndarray, gt: np.ndarray) -> float:
+    """Mean SSIM of images in [0, 1] (Wang et al. 2004), averaged over channels.
+
+    pred, gt (H,W) or (H,W,C), H and W >= 11. The local statistics use an 11x11 Gaussian
+    window (sigma 1.5) and only windows that lie wholly inside the image are averaged (the
+    'valid' region of the reference MATLAB code), so no border padding enters the score.
+    """
+    x = np.asarray(pred, np.float64)
+    y = np.asarray(gt, np.float64)
+    if x.shape != y.shape:
+        raise ValueError(f"ssim: shapes differ {x.shape} vs {y.shape}")
+    if x.ndim == 2:
+        x, y = x[..., None], y[..., None]
+    r = SSIM_WINDOW // 2
+    if x.shape[0] < SSIM_WINDOW or x.shape[1] < SSIM_WINDOW:
+        raise ValueError(f"ssim needs images of at least {SSIM_WINDOW}x{SSIM_WINDOW}")
+    c1, c2 = 0.01**2, 0.03**2
+
+    def blur(a):  # (H,W,C) -> interior (H-10,W-10,C); the border mode cannot reach the interior
+        out = cv2.GaussianBlur(a, (SSIM_WINDOW, SSIM_WINDOW), SSIM_SIGMA, borderType=cv2.BORDER_REFLECT)
+        out = out.reshape(a.shape)
+        return out[r:-r, r:-r]
+
+    mx, my = blur(x), blur(y)
+    sxx = blur(x * x) - mx * mx
+    syy = blur(y * y) - my * my
+    sxy = blur(x * y) - mx * my
+    smap = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
+    return float(smap.mean(axis=(0, 1)).mean())
+
+
+def depth_l1(pred: np.ndarray, gt: np.ndarray) -> float:
+    """Mean |pred - gt| over the pixels where gt > 0, in the unit of the inputs.
+
+    A pixel the renderer left empty (pred = 0) where gt is valid counts with its full error:
+    missing geometry is an error, not an excuse. NaN when gt has no valid pixel.
+    """
+    pred = np.asarray(pred, np.float64)
+    gt = np.asarray(gt, np.float64)
+    valid = gt > 0
+    if not valid.any():
+        return float("nan")
+    return float(np.abs(pred[valid] - gt[valid]).mean())
+
+
+class MeanAccumulator:
+    """Mean of per-frame scores (PSNR, SSIM, depth L1 are averaged over frames, as SplaTAM does)."""
+
+    def __init__(self):
+        self.total = 0.0
+        self.count = 0
+
+    def add(self, value: float) -> None:
+        if not np.isnan(value):
+            self.total += value
+            self.count += 1
+
+    def mean(self) -> float | None:
+        return self.total / self.count if self.count else None
+
+
+# ---------------------------------------------------------------------------------------------
+# Semantic segmentation
+
+
+class ConfusionAccumulator:
+    """One confusion matrix over all pixels of all frames, for mIoU.
+
+    Classes are the given category ids. A ground-truth pixel that is void (-1) or of an unknown
+    class is ignored; a prediction that is void or unknown at a labelled pixel is a miss of the
+    ground-truth class (it lands in an extra 'none' column).
+    """
+
+    def __init__(self, category_ids):
+        self.ids = np.array(sorted(int(c) for c in category_ids), dtype=np.int64)
+        k = len(self.ids)
+        self.matrix = np.zeros((k, k + 1), dtype=np.int64)  # rows: gt class, cols: pred class | none
+
+    def _index(self, sem: np.ndarray) -> np.ndarray:
+        """(H,W) category ids (-1 = void) -> class index, len(ids) for void/unknown."""
+        k = len(self.ids)
+        if k == 0:
+            return np.full(sem.shape, 0, np.int64)
+        pos = np.clip(np.searchsorted(self.ids, sem), 0, k - 1)
+        return np.where(self.ids[pos] == sem, pos, k)
+
+    def update(self, gt_sem: np.ndarray, pred_sem: np.ndarray) -> None:
+        """gt_sem, pred_sem (H,W) int category ids, -1 = void."""
+        if gt_sem.shape != pred_sem.shape:
+            raise ValueError(f"label shapes differ: {gt_sem.shape} vs {pred_sem.shape}")
+        k = len(self.ids)
+        g = self._index(np.asarray(gt_sem).ravel())
+        p = self._index(np.asarray(pred_sem).ravel())
+        keep = g < k
+        self.matrix += np.bincount(g[keep] * (k + 1) + p[keep], minlength=k * (k + 1)).reshape(k, k + 1)
+
+    def iou(self) -> dict[int, float]:
+        """Category id -> IoU (0..1) for the classes present in ground truth or prediction."""
+        k = len(self.ids)
+        tp = np.diag(self.matrix[:, :k])
+        fn = self.matrix.sum(1) - tp
+        fp = self.matrix[:, :k].sum(0) - tp
+        denom = tp + fp + fn
+        return {int(c): float(tp[i] / denom[i]) for i, c in enumerate(self.ids) if denom[i] > 0}
+
+    def miou(self) -> float | None:
+        """Mean IoU in percent over the present classes; None when there is none."""
+        ious = self.iou()
+        return 100.0 * float(np.mean(list(ious.values()))) if ious else None
+
+
+# ---------------------------------------------------------------------------------------------
+# Panoptic quality
+
+# panopticapi's rule: a match needs IoU strictly above 0.5, which also makes matches unique.
+MATCH_IOU = 0.5
+
+
+class _PQCounts:
+    """Per-class TP / FP / FN counts and matched-IoU sums, reduced to PQ/SQ/RQ."""
+
+    def __init__(self, categories: dict[int, Category]):
+        self.categories = dict(categories)
+        self.cat_ids = np.array(sorted(self.categories), dtype=np.int64)
+        k = len(self.cat_ids)
+        self.tp = np.zeros(k, np.int64)
+        self.fp = np.zeros(k, np.int64)
+        self.fn = np.zeros(k, np.int64)
+        self.iou = np.zeros(k, np.float64)
+
+    def cat_index(self, cats: np.ndarray, where: str) -> np.ndarray:
+        cats = np.asarray(cats, np.int64)
+        pos = np.clip(np.searchsorted(self.cat_ids, cats), 0, max(len(self.cat_ids) - 1, 0))
+        if len(cats) and (len(self.cat_ids) == 0 or np.any(self.cat_ids[pos] != cats)):
+            bad = sorted(set(cats.tolist()) - set(self.cat_ids.tolist()))
+            raise ValueError(f"{where} segments have category ids {bad[:5]} that are not in the label set")
+        return pos
+
+    def match(self, pair_gt, pair_pred, inter, gt_area, gt_cat, gt_crowd, pred_area, pred_cat,
+              void_inter) -> None:
+        """Match the segments of one image (or one whole sequence) and add the counts.
+
+        Segments are numbered 0..G-1 (ground truth) and 0..P-1 (prediction).
+        pair_gt, pair_pred, inter (M,): the overlapping pairs and their pixel counts.
+        gt_area (G,), gt_cat (G,), gt_crowd (G,) bool; pred_area (P,), pred_cat (P,);
+        void_inter (P,): pixels of each predicted segment on void ground truth.
+        """
+        gcat = self.cat_index(gt_cat, "ground-truth")
+        pcat = self.cat_index(pred_cat, "predicted")
+        gt_crowd = np.asarray(gt_crowd, bool)
+        pair_gt = np.asarray(pair_gt, np.int64)
+        pair_pred = np.asarray(pair_pred, np.int64)
+        inter = np.asarray(inter, np.float64)
+        # Void pixels do not count against a prediction: they leave its area in the union.
+        union = pred_area[pair_pred] + gt_area[pair_gt] - inter - void_inter[pair_pred]
+        iou = inter / np.maximum(union, 1)
+        ok = (gcat[pair_gt] == pcat[pair_pred]) & ~gt_crowd[pair_gt] & (iou > MATCH_IOU)
+        mg, mp, miou = pair_gt[ok], pair_pred[ok], iou[ok]
+        np.add.at(self.tp, gcat[mg], 1)
+        np.add.at(self.iou, gcat[mg], miou)
+        g_matched = np.zeros(len(gt_area), bool)
+        g_matched[mg] = True
+        p_matched = np.zeros(len(pred_area), bool)
+        p_matched[mp] = True
+        np.add.at(self.fn, gcat[~g_matched & ~gt_crowd], 1)
+        # An unmatched prediction lying mostly on void or on a crowd region of its own class is
+        # ignored rather than counted false (panopticapi: > 0.5 of its area).
+        crowd_pair = gt_crowd[pair_gt] & (gcat[pair_gt] == pcat[pair_pred])
+        ignored = void_inter.astype(np.float64).copy()
+        np.add.at(ignored, pair_pred[crowd_pair], inter[crowd_pair])
+        fp = ~p_matched & (ignored / np.maximum(pred_area, 1) <= MATCH_IOU)
+        np.add.at(self.fp, pcat[fp], 1)
+
+    def result(self) -> dict:
+        """{"pq","sq","rq"} in percent over the classes with any TP/FP/FN, the same for things
+        ("pq_th", ...) and stuff ("pq_st", ...), "per_class", and the class counts."""
+        n = self.tp + self.fp + self.fn
+        denom = self.tp + 0.5 * self.fp + 0.5 * self.fn
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sq = np.where(self.tp > 0, self.iou / np.maximum(self.tp, 1), 0.0)
+            rq = np.where(n > 0, self.tp / np.where(denom > 0, denom, 1), 0.0)
+        pq = sq * rq
+        isthing = np.array([self.categories[int(c)].isthing for c in self.cat_ids], bool)
+        out: dict = {}
+        for suffix, sel in (("", np.ones_like(isthing)), ("_th", isthing), ("_st", ~isthing)):
+            use = sel & (n > 0)
+            for name, arr in (("pq", pq), ("sq", sq), ("rq", rq)):
+                out[name + suffix] = 100.0 * float(arr[use].mean()) if use.any() else None
+            out["classes" + suffix] = int(use.sum())
+        out["per_class"] = {
+            int(c): {"pq": 100 * float(pq[i]), "sq": 100 * float(sq[i]), "rq": 100 * float(rq[i]),
+                     "tp": int(self.tp[i]), "fp": int(self.fp[i]), "fn": int(self.fn[i])}
+            for i, c in enumerate(self.cat_ids) if n[i] > 0
+        }
+        return out
+
+
+def _pair_counts(gt_keys: np.ndarray, pred_keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Joint pixel histogram of two (H*W,) non-negative int label maps -> (gt, pred, count)."""
+    gt_keys = np.asarray(gt_keys, np.int64)
+    pred_keys = np.asarray(pred_keys, np.int64)
+    span = int(pred_keys.max(initial=0)) + 1
+    joint, counts = np.unique(gt_keys * span + pred_keys, return_counts=True)
+    return joint // span, joint % span, counts
+
+
+def _segment_table(labels: PanopticLabels) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sorted segment ids, their category ids and crowd flags."""
+    ids = np.array(sorted(labels.segments), dtype=np.int64)
+    cats = np.array([labels.segments[i].category_id for i in ids.tolist()], dtype=np.int64)
+    crowd = np.array([labels.segments[i].iscrowd for i in ids.tolist()], dtype=bool)
+    return ids, cats, crowd
+
+
+def _dense(ids_map: np.ndarray, seg_ids: np.ndarray, where: str) -> np.ndarray:
+    """(H,W) segment ids -> (H*W,) 1 + position in seg_ids, 0 for void (id 0)."""
+    flat = np.asarray(ids_map, np.int64).ravel()
+    if len(seg_ids) == 0:
+        if np.any(flat != 0):
+            raise ValueError(f"{where} labels have segment pixels but no segments")
+        return np.zeros_like(flat)
+    pos = np.clip(np.searchsorted(seg_ids, flat), 0, len(seg_ids) - 1)
+    found = seg_ids[pos] == flat
+    if np.any(~found & (flat != 0)):
+        raise ValueError(f"{where} labels have pixel ids missing from their segments")
+    return np.where(found, pos + 1, 0)
+
+
+class PanopticAccumulator:
+    """PQ/SQ/RQ the COCO way: segments matched within each frame, counts summed over frames,
+    PQ averaged over the classes present (panopticapi's pq_compute)."""
+
+    def __init__(self, categories: dict[int, Category]):
+        self.counts = _PQCounts(categories)
+        self.frames = 0
+
+    def update(self, gt: PanopticLabels, pred: PanopticLabels) -> None:
+        if gt.ids.shape != pred.ids.shape:
+            raise ValueError(f"label shapes differ: {gt.ids.shape} vs {pred.ids.shape}")
+        g_ids, g_cat, g_crowd = _segment_table(gt)
+        p_ids, p_cat, _ = _segment_table(pred)
+        g = _dense(gt.ids, g_ids, "ground-truth")
+        p = _dense(pred.ids, p_ids, "predicted")
+        pg, pp, cnt = _pair_counts(g, p)
+        gt_area = np.bincount(g, minlength=len(g_ids) + 1)[1:]
+        pred_area = np.bincount(p, minlength=len(p_ids) + 1)[1:]
+        void_inter = np.bincount(p[g == 0], minlength=len(p_ids) + 1)[1:]
+        # Segments listed but absent from the image have no pixels; panopticapi never sees them.
+        g_live, p_live = gt_area > 0, pred_area > 0
+        gmap = np.cumsum(g_live) - 1
+        pmap = np.cumsum(p_live) - 1
+        both = (pg > 0) & (pp > 0)
+        self.counts.match(gmap[pg[both] - 1], pmap[pp[both] - 1], cnt[both],
+                          gt_area[g_live], g_cat[g_live], g_crowd[g_live],
+                          pred_area[p_live], p_cat[p_live], void_inter[p_live])
+        self.frames += 1
+
+    def result(self) -> dict:
+        out = self.counts.result()
+        out["frames"] = self.frames
+        return out
+
+
+class ScenePanopticAccumulator:
+    """Scene-level PQ: a segment is everything one id covers over the whole sequence, and the
+    matching is done once at the end, so an object scores only if its id agrees across views.
+
+    Key of a segment: (category, id) for things; the category alone for stuff, which has one
+    segment per class by definition (its per-frame ids carry no meaning). A predicted id whose
+    class flickers thus splits into one segment per class it took. Memory: one counter per
+    overlapping (gt segment, predicted segment) pair, independent of the number of frames.
+    """
+
+    def __init__(self, categories: dict[int, Category]):
+        self.categories = dict(categories)
+        self._keys: list[dict[tuple[int, int], int]] = [{}, {}]  # gt, pred: key -> index
+        self._crowd: list[bool] = []
+        self._pairs: dict[tuple[int, int], int] = {}
+        self._area = [np.zeros(0, np.int64), np.zeros(0, np.int64)]
+        self._void = np.zeros(0, np.int64)
+        self.frames = 0
+
+    def _segment_index(self, which: int, labels: PanopticLabels) -> np.ndarray:
+        """(H*W,) 1 + scene-wide segment index per pixel, 0 = void."""
+        ids, cats, crowd = _segment_table(labels)
+        table = self._keys[which]
+        idx = np.empty(len(ids), np.int64)
+        for j, (sid, cat) in enumerate(zip(ids.tolist(), cats.tolist())):
+            c = self.categories.get(cat)
+            key = (cat, sid if (c is None or c.isthing) else 0)
+            if key not in table:
+                table[key] = len(table)
+                if which == 0:
+                    self._crowd.append(bool(crowd[j]))
+            idx[j] = table[key]
+        dense = _dense(labels.ids, ids, "ground-truth" if which == 0 else "predicted")
+        return np.concatenate([[0], idx + 1])[dense]
+
+    def update(self, gt: PanopticLabels, pred: PanopticLabels) -> None:
+        if gt.ids.shape != pred.ids.shape:
+            raise ValueError(f"label shapes differ: {gt.ids.shape} vs {pred.ids.shape}")
+        g = self._segment_index(0, gt)
+        p = self._segment_index(1, pred)
+        for which, lab in ((0, g), (1, p)):
+            n = len(self._keys[which])
+            area = np.bincount(lab, minlength=n + 1)[1:]
+            grown = np.zeros(n, np.int64)
+            grown[: len(self._area[which])] = self._area[which]
+            self._area[which] = grown + area
+        npred = len(self._keys[1])
+        void = np.zeros(npred, np.int64)
+        void[: len(self._void)] = self._void
+        self._void = void + np.bincount(p[g == 0], minlength=npred + 1)[1:]
+        pg, pp, cnt = _pair_counts(g, p)
+        for a, b, c in zip(pg.tolist(), pp.tolist(), cnt.tolist()):
+            if a and b:
+                self._pairs[(a - 1, b - 1)] = self._pairs.get((a - 1, b - 1), 0) + c
+        self.frames += 1
+
+    def result(self) -> dict:
+        counts = _PQCounts(self.categories)
+        gkeys = sorted(self._keys[0].items(), key=lambda kv: kv[1])
+        pkeys = sorted(self._keys[1].items(), key=lambda kv: kv[1])
+        pairs = np.array(list(self._pairs.keys()), np.int64).reshape(-1, 2)
+        counts.match(pairs[:, 0], pairs[:, 1], np.array(list(self._pairs.values()), np.int64),
+                     self._area[0], np.array([k[0] for k, _ in gkeys], np.int64), np.array(self._crowd, bool),
+                     self._area[1], np.array([k[0] for k, _ in pkeys], np.int64), self._void)
+        out = counts.result()
+        out["frames"] = self.frames
+        return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Cross-view id consistency
+
+
+def covisible_correspondences(depth_a: np.ndarray, pose_a: np.ndarray, depth_b: np.ndarray, pose_b: np.ndarray,
+                              K: np.ndarray, rel_tol: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels of view a that view b also sees, and where.
+
+    depth (H,W) metres (0 = invalid), pose camera-to-world (4,4), K (3,3) shared. A pixel of a
+    is co-visible when its back-projected point lands inside b in front of the camera and b's
+    depth at the nearest pixel agrees within `rel_tol` (relative), i.e. it is not occluded.
+    Returns flat pixel indices (M,) into a and (M,) into b.
+    """
+    H, W = depth_a.shape
+    K = np.asarray(K, np.float64)
+    rows, cols = np.nonzero(depth_a > 0)
+    z = depth_a[rows, cols].astype(np.float64)
+    pts = np.stack([(cols - K[0, 2]) / K[0, 0] * z, (rows - K[1, 2]) / K[1, 1] * z, z], 1)
+    rel = np.linalg.inv(np.asarray(pose_b, np.float64)) @ np.asarray(pose_a, np.float64)  # a -> b
+    q = pts @ rel[:3, :3].T + rel[:3, 3]
+    front = q[:, 2] > 1e-6
+    zq = np.where(front, q[:, 2], 1.0)
+    u = np.rint(K[0, 0] * q[:, 0] / zq + K[0, 2]).astype(np.int64)
+    v = np.rint(K[1, 1] * q[:, 1] / zq + K[1, 2]).astype(np.int64)
+    inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    u, v, zq = u[inside], v[inside], zq[inside]
+    zb = depth_b[v, u].astype(np.float64)
+    agree = (zb > 0) & (np.abs(zb - zq) <= rel_tol * zb)
+    src = (rows[inside] * W + cols[inside])[agree]
+    return src, (v * W + u)[agree]
+
+
+def id_agreement(ids_a: np.ndarray, ids_b: np.ndarray) -> tuple[int, int]:
+    """(agreeing, total) over corresponding labelled pixels after the best one-to-one id matching.
+
+    ids_a, ids_b (M,) segment ids of the same physical points in two views; pixels void (0) in
+    either view are left out. The matching maximises the number of agreeing pixels (Hungarian).
+    """
+    keep = (ids_a != 0) & (ids_b != 0)
+    a, b = ids_a[keep], ids_b[keep]
+    if len(a) == 0:
+        return 0, 0
+    ua, ia = np.unique(a, return_inverse=True)
+    ub, ib = np.unique(b, return_inverse=True)
+    table = np.zeros((len(ua), len(ub)), np.int64)
+    np.add.at(table, (ia, ib), 1)
+    r, c = linear_sum_assignment(table, maximize=True)
+    return int(table[r, c].sum()), int(len(a))
+
+
+class IdConsistencyAccumulator:
+    """Cross-view id consistency: for frame pairs `gap` apart, the share of co-visible labelled
+    pixels whose ids agree after the best one-to-one matching of the two frames' ids.
+
+    Keeps only the last `gap` frames. `share` is pixel-weighted over all pairs; `mean_pair`
+    averages the per-pair shares.
+    """
+
+    def __init__(self, K: np.ndarray, gap: int = 10, rel_tol: float = 0.05):
+        self.K = np.asarray(K, np.float64)
+        self.gap = int(gap)
+        self.rel_tol = rel_tol
+        self._window: deque = deque(maxlen=self.gap)
+        self.agree = 0
+        self.total = 0
+        self._pair_shares: list[float] = []
+
+    def update(self, ids: np.ndarray, depth: np.ndarray, pose: np.ndarray) -> None:
+        """ids (H,W) segment ids (0 = void), depth (H,W) metres, pose (4,4) camera-to-world."""
+        if len(self._window) == self.gap:
+            ids_a, depth_a, pose_a = self._window[0]
+            src, dst = covisible_correspondences(depth_a, pose_a, depth, pose, self.K, self.rel_tol)
+            agree, total = id_agreement(ids_a.ravel()[src], ids.ravel()[dst])
+            if total:
+                self.agree += agree
+                self.total += total
+                self._pair_shares.append(agree / total)
+        self._window.append((np.asarray(ids), np.asarray(depth), np.asarray(pose)))
+
+    def result(self) -> dict:
+        return {
+            "share": self.agree / self.total if self.total else None,
+            "mean_pair": float(np.mean(self._pair_shares)) if self._pair_shares else None,
+            "pairs": len(self._pair_shares),
+            "gap": self.gap,
+        }
