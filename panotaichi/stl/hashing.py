@@ -1,0 +1,230 @@
+"""A fixed-capacity open-addressing hash set of int64 keys in Taichi, plus voxel keys of pixels.
+
+Why open addressing with `atomic_min` instead of Taichi's sparse SNodes: sparse SNodes need a
+bounded index space (a scene's voxel grid is not known in advance), do not run on Vulkan, and
+their structure cannot be cleared cheaply between calls; a flat table of int64 keys is one
+tensor, cleared with a fill, and works wherever 64-bit atomics do (CPU, CUDA).
+
+Insertion is lock-free with only `atomic_min` (Taichi has no compare-and-swap): empty slots hold
+EMPTY (the largest int64); a thread carrying key k probes linearly from k's home slot and does
+old = atomic_min(slot, k). old == k or old == EMPTY: done. old < k: the slot keeps old, go on.
+old > k: k displaced old, so the thread now carries old onward (old's probe path runs through
+this slot, so continuing at the next slot is valid for it). Slots only ever decrease and never
+empty again, so every key stays reachable from its home without passing an empty slot, and a
+key sits in at most one slot (any carrier of k passing a slot before k's position finds it
+already < k). Lookups probe from home until they meet the key or an empty slot.
+"""
+
+
+import taichi as ti
+import torch
+
+from panotaichi import backend
+
+EMPTY = (1 << 63) - 1  # key of an empty slot, also the key of "no point" (invalid depth)
+_BIAS = 1 << 20  # voxel coordinates in [-2^20, 2^20) pack into 21 bits each
+_MULT = 0x9E3779B97F4A7C15  # Fibonacci hashing multiplier
+
+
+@ti.func
+def _home(key, mask):
+    h = ti.cast(key, ti.u64) * ti.u64(_MULT)
+    return ti.cast(h >> ti.u64(29), ti.i64) & mask
+
+
+@ti.kernel
+def _insert(keys: ti.types.ndarray(dtype=ti.i64, ndim=1), table: ti.types.ndarray(dtype=ti.i64, ndim=1),
+            overflow: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+    mask = ti.cast(table.shape[0] - 1, ti.i64)
+    for i in keys:
+        k = keys[i]
+        if k != ti.i64(EMPTY):
+            s = _home(k, mask)
+            steps = ti.i64(0)
+            while steps <= mask:
+                old = ti.atomic_min(table[s], k)
+                if old == k or old == ti.i64(EMPTY):
+                    break
+                if old > k:
+                    k = old
+                s = (s + 1) & mask
+                steps += 1
+            if steps > mask:
+                overflow[0] = 1
+
+
+@ti.kernel
+def _lookup(keys: ti.types.ndarray(dtype=ti.i64, ndim=1), table: ti.types.ndarray(dtype=ti.i64, ndim=1),
+            slots: ti.types.ndarray(dtype=ti.i64, ndim=1)):
+    mask = ti.cast(table.shape[0] - 1, ti.i64)
+    for i in keys:
+        k = keys[i]
+        found = ti.i64(-1)
+        if k != ti.i64(EMPTY):
+            s = _home(k, mask)
+            steps = ti.i64(0)
+            while steps <= mask:
+                t = table[s]
+                if t == k:
+                    found = s
+                    break
+                if t == ti.i64(EMPTY):
+                    break
+                s = (s + 1) & mask
+                steps += 1
+        slots[i] = found
+
+
+@ti.kernel
+def _voxel_keys(depth: ti.types.ndarray(dtype=ti.f32, ndim=3), c2w: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                kinv: ti.types.ndarray(dtype=ti.f32, ndim=1), inv_voxel: ti.f32,
+                keys: ti.types.ndarray(dtype=ti.i64, ndim=1)):
+    # Eq. 12: P = E^-1 G^-1 d p, then quantise to the voxel grid
+    n_t, h, w = depth.shape[0], depth.shape[1], depth.shape[2]
+    for t, r, c in ti.ndrange(n_t, h, w):
+        d = depth[t, r, c]
+        key = ti.i64(EMPTY)
+        if d > 0:
+            xc = (kinv[0] * c + kinv[1]) * d  # kinv = (1/fx, -cx/fx, 1/fy, -cy/fy)
+            yc = (kinv[2] * r + kinv[3]) * d
+            vox = ti.Vector([0, 0, 0], dt=ti.i64)
+            for a in ti.static(range(3)):
+                p = c2w[t, a, 0] * xc + c2w[t, a, 1] * yc + c2w[t, a, 2] * d + c2w[t, a, 3]
+                vox[a] = ti.cast(ti.floor(p * inv_voxel), ti.i64) + _BIAS
+            key = (vox[0] << ti.i64(42)) | (vox[1] << ti.i64(21)) | vox[2]
+        keys[(t * h + r) * w + c] = key
+
+
+@ti.kernel
+def _count(slots: ti.types.ndarray(dtype=ti.i64, ndim=1), weights: ti.types.ndarray(dtype=ti.i32, ndim=1),
+           counts: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+    for i in slots:
+        if slots[i] >= 0:
+            ti.atomic_add(counts[slots[i]], weights[i])
+
+
+@ti.kernel
+def _best_label(table: ti.types.ndarray(dtype=ti.i64, ndim=1), counts: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                n_labels: ti.i64, best: ti.types.ndarray(dtype=ti.i64, ndim=1)):
+    # pair key = voxel slot * n_labels + label; best[voxel] = max of (count << 32 | label)
+    for s in table:
+        k = table[s]
+        if k != ti.i64(EMPTY):
+            vox = k // n_labels
+            lab = k % n_labels
+            ti.atomic_max(best[vox], (ti.cast(counts[s], ti.i64) << ti.i64(32)) | lab)
+
+
+def _pow2_at_least(n: int) -> int:
+    return 1 << max(4, int(n - 1).bit_length())
+
+
+class KeyTable:
+    """Open-addressing set of int64 keys; capacity is a power of two and doubles on overflow.
+
+    `insert(keys)` adds keys (EMPTY entries are skipped) and returns the slot of every key
+    (-1 for EMPTY). Slots stay valid until the table grows: after an insert that grew it,
+    `before_growth` holds the table as it was, so holders of slot-aligned data can `remap`.
+    """
+
+    def __init__(self, capacity: int, device: str | torch.device = "cpu"):
+        self.device = torch.device(device)
+        self.table = torch.full((_pow2_at_least(capacity),), EMPTY, dtype=torch.int64, device=self.device)
+        self.before_growth: torch.Tensor | None = None
+
+    @property
+    def capacity(self) -> int:
+        return int(self.table.shape[0])
+
+    def clear(self) -> None:
+        self.table.fill_(EMPTY)
+
+    def occupied(self) -> int:
+        return int((self.table != EMPTY).sum())
+
+    def _try_insert(self, keys: torch.Tensor) -> bool:
+        overflow = torch.zeros(1, dtype=torch.int32, device=self.device)
+        backend.launch(_insert, keys, self.table, overflow)
+        return int(overflow[0]) == 0
+
+    def insert(self, keys: torch.Tensor, max_load: float = 0.5) -> torch.Tensor:
+        """keys (M,) int64 -> slots (M,) int64. Grows first when the table would pass max_load."""
+        keys = keys.to(self.device, torch.int64).contiguous()
+        self.before_growth = None
+        bound = self.occupied() + int(keys.shape[0])
+        if bound > max_load * self.capacity:
+            self._grow(_pow2_at_least(int(bound / max_load)))
+        while not self._try_insert(keys):  # only when max_load >= 1 lets the table fill up
+            self._grow(self.capacity * 2)
+        return self.lookup(keys)
+
+    def lookup(self, keys: torch.Tensor) -> torch.Tensor:
+        keys = keys.to(self.device, torch.int64).contiguous()
+        slots = torch.empty_like(keys)
+        backend.launch(_lookup, keys, self.table, slots)
+        return slots
+
+    def _grow(self, capacity: int) -> None:
+        old = self.table
+        if self.before_growth is None:
+            self.before_growth = old
+        self.table = torch.full((capacity,), EMPTY, dtype=torch.int64, device=self.device)
+        live = old[old != EMPTY].contiguous()
+        if not self._try_insert(live):
+            raise RuntimeError("hash table rehash overflowed")  # cannot happen: capacity > live
+
+    def remap(self, data: torch.Tensor, fill=0) -> torch.Tensor:
+        """Move slot-aligned data (old_capacity, ...) of `before_growth` to the current slots."""
+        old_table = self.before_growth
+        if old_table is None:
+            return data
+        live = old_table != EMPTY
+        out = torch.full((self.capacity, *data.shape[1:]), fill, dtype=data.dtype, device=self.device)
+        out[self.lookup(old_table[live].contiguous())] = data[live]
+        return out
+
+
+def voxel_keys(depth: torch.Tensor, c2w: torch.Tensor, K, voxel_size: float) -> torch.Tensor:
+    """Voxel key of every pixel of T frames (EMPTY where depth is 0).
+
+    depth (T,H,W) float32 metres; c2w (T,4,4) camera-to-world; K (3,3). Returns (T*H*W,) int64.
+    """
+    depth = depth.to(torch.float32).contiguous()
+    c2w = c2w.to(depth.device, torch.float32).contiguous()
+    fx, fy, cx, cy = float(K[0][0]), float(K[1][1]), float(K[0][2]), float(K[1][2])
+    kinv = torch.tensor([1 / fx, -cx / fx, 1 / fy, -cy / fy], dtype=torch.float32, device=depth.device)
+    keys = torch.empty(depth.numel(), dtype=torch.int64, device=depth.device)
+    backend.launch(_voxel_keys, depth, c2w, kinv, 1.0 / float(voxel_size), keys)
+    return keys
+
+
+def majority_vote(slots: torch.Tensor, labels: torch.Tensor, n_voxels: int, n_labels: int,
+                  weights: torch.Tensor | None = None, pairs: KeyTable | None = None):
+    """Per-voxel most frequent label (Eq. 13's mean of one-hot region predictions, arg-maxed).
+
+    slots (M,) int64 voxel slot per point (-1 = none); labels (M,) int64 in [0, n_labels) or -1
+    (no vote); weights (M,) int32 votes per point (default 1). Returns (label (n_voxels,) int64,
+    -1 where no votes; share (n_voxels,) float32 = winner's votes / all votes).
+    """
+    device = slots.device
+    voting = (slots >= 0) & (labels >= 0)
+    pair_keys = torch.where(voting, slots * n_labels + labels, torch.full_like(slots, EMPTY))
+    if weights is None:
+        weights = torch.ones_like(slots, dtype=torch.int32)
+    weights = torch.where(voting, weights.to(torch.int32), torch.zeros_like(weights, dtype=torch.int32))
+    if pairs is None:
+        pairs = KeyTable(2 * int(voting.sum()) + 16, device)
+    else:
+        pairs.clear()
+    pair_slots = pairs.insert(pair_keys)
+    counts = torch.zeros(pairs.capacity, dtype=torch.int32, device=device)
+    backend.launch(_count, pair_slots, weights.contiguous(), counts)
+    best = torch.full((n_voxels,), -1, dtype=torch.int64, device=device)
+    backend.launch(_best_label, pairs.table, counts, int(n_labels), best)
+    total = torch.zeros(n_voxels, dtype=torch.int32, device=device)
+    backend.launch(_count, torch.where(voting, slots, torch.full_like(slots, -1)), weights.contiguous(), total)
+    has = best >= 0
+    label = torch.where(has, best & 0xFFFFFFFF, torch.full_like(best, -1))
+    share = torch.where(has, (best >> 32).to(torch.float32) / total.clamp(min=1).to(torch.float32),
+                        torch.zeros(n_voxels, device=device))
+    return label, share

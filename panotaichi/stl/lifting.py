@@ -1,0 +1,187 @@
+"""Spatial-Temporal Lifting (PanoSLAM Sec. 3.2, Eq. 12-13): pseudo-labels made to agree in 3D.
+
+The T frames of the mapping window are back-projected with their depth, pose and intrinsics
+(Eq. 12) and quantised to voxels of size S_n in a Taichi hash table (`hashing.py`); pixels that
+share a voxel are in correspondence and get the same label, the voxel's mean of the one-hot
+region predictions arg-maxed, i.e. its majority label (Eq. 13). Classes follow the regions.
+
+What the paper leaves open is how segment ids of different frames become comparable: a 2D model
+numbers its segments per frame. Here they are associated with *tracks*, frame by frame, oldest
+first, through a voxel label memory:
+
+1. Every voxel remembers the track that first reached it (first come; the majority vote below
+   corrects it).
+2. For each segment of frame t (largest first), count how many of its pixels fall in voxels that
+   already carry a track, per track. If at least `min_overlap` of those pixels (and at least
+   `min_pixels`) point at one track of the same kind (thing/stuff), the segment joins that
+   track; otherwise it opens a new track. Several segments of one frame may join one track: a
+   2D model that splits an object in one view is merged by the views that do not.
+3. Voxels the frame reaches first take its tracks.
+
+Then every voxel votes (Taichi kernels: a second hash table keyed by (voxel, track) counts the
+pairs, an atomic max over count << 32 | track picks the winner) and each pixel takes its voxel's
+winner; void pixels with depth take it too, so labels seen in one view fill holes of another.
+A track's class is the pixel-weighted majority of its segments' classes, so class flicker
+between views is voted away as well.
+
+With `persistent` the voxel table, the voxel memory (one track per voxel, joining the vote with
+`memory_weight`) and the tracks' class votes live for the whole sequence, so track ids are
+stable over the run and not only inside one window; without it each call starts afresh.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from panotaichi.config import STLConfig
+from panotaichi.stl.hashing import KeyTable, majority_vote, voxel_keys
+from panotaichi.types import Category, Frame, PanopticLabels, Segment
+
+
+class LiftResult(NamedTuple):
+    labels: list[PanopticLabels]  # refined labels per frame; ids = track + 1, consistent across them
+    confidence: list[np.ndarray]  # (H,W) float32 share of the voxel's votes the winner got, 0 = none
+    seconds: float  # wall time of the call
+    kernel_seconds: float  # of which in the Taichi hash kernels (back-projection, hashing, vote)
+    points: int  # back-projected points (pixels with depth)
+
+
+def _segment_index(labels: PanopticLabels) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(H*W,) int64 local segment index (-1 = void), (S,) category ids, (S,) isthing."""
+    seg_ids = np.array(sorted(labels.segments), dtype=np.int64)
+    flat = labels.ids.reshape(-1).astype(np.int64)
+    pos = np.searchsorted(seg_ids, flat)
+    pos = np.clip(pos, 0, max(len(seg_ids) - 1, 0))
+    found = (seg_ids[pos] == flat) if len(seg_ids) else np.zeros(flat.shape, bool)
+    local = np.where(found & (flat != 0), pos, -1)
+    cats = np.array([labels.segments[int(i)].category_id for i in seg_ids], dtype=np.int64)
+    things = np.array([labels.categories[int(c)].isthing if int(c) in labels.categories else True
+                       for c in cats], dtype=bool)
+    return local, cats, things
+
+
+class SpatialTemporalLifting:
+    """Refines the pseudo-labels of a window of frames; see the module docstring."""
+
+    def __init__(self, cfg: STLConfig, categories: dict[int, Category], device: str | torch.device = "cpu"):
+        self.cfg = cfg
+        self.categories = categories
+        self.device = torch.device(device)
+        self.table = KeyTable(1 << 16, self.device)
+        self.pairs = KeyTable(1 << 16, self.device)
+        self._reset_memory()
+
+    def _reset_memory(self) -> None:
+        self.memory = np.full(self.table.capacity, -1, dtype=np.int64)  # track per voxel slot
+        self.track_thing: list[bool] = []
+        self.class_votes: list[dict[int, int]] = []  # per track: category id -> pixels
+
+    def _new_track(self, isthing: bool) -> int:
+        self.track_thing.append(bool(isthing))
+        self.class_votes.append({})
+        return len(self.track_thing) - 1
+
+    def __call__(self, frames: list[tuple[Frame, np.ndarray]]) -> LiftResult:
+        """frames: [(Frame with depth and pseudo_labels, c2w (4,4)), ...], oldest first."""
+        start = time.perf_counter()
+        cfg = self.cfg
+        if not cfg.persistent:
+            self.table.clear()
+            self._reset_memory()
+        h, w = frames[0][0].depth.shape
+        depth = torch.from_numpy(np.stack([f.depth for f, _ in frames]).astype(np.float32)).to(self.device)
+        c2w = torch.from_numpy(np.stack([np.asarray(p, dtype=np.float32) for _, p in frames])).to(self.device)
+        tk = time.perf_counter()
+        keys = voxel_keys(depth, c2w, frames[0][0].intrinsics.K, cfg.voxel_size)
+        slots_t = self.table.insert(keys)
+        kernel_s = time.perf_counter() - tk
+        if self.table.before_growth is not None:  # the memory is aligned with the slots
+            mem = torch.from_numpy(self.memory).to(self.device)
+            self.memory = self.table.remap(mem, fill=-1).cpu().numpy()
+        slots = slots_t.cpu().numpy().reshape(len(frames), h * w)
+        touched = np.unique(slots[slots >= 0])
+        remembered = touched[self.memory[touched] >= 0]  # before this window's frames write to it
+        prior = self.memory[remembered]
+
+        tracks = np.full((len(frames), h * w), -1, dtype=np.int64)
+        for t, (frame, _) in enumerate(frames):
+            if frame.pseudo_labels is not None:
+                tracks[t] = self._associate(frame.pseudo_labels, slots[t])
+
+        # Eq. 13: every voxel takes the majority track of the pixels in it
+        flat_slots = slots_t
+        flat_tracks = torch.from_numpy(tracks.reshape(-1)).to(self.device)
+        weights = torch.ones_like(flat_slots, dtype=torch.int32)
+        n_tracks = max(len(self.track_thing), 1)
+        if cfg.persistent:
+            flat_slots = torch.cat([flat_slots, torch.from_numpy(remembered).to(self.device)])
+            flat_tracks = torch.cat([flat_tracks, torch.from_numpy(prior).to(self.device)])
+            weights = torch.cat([weights, torch.full((len(remembered),), int(cfg.memory_weight),
+                                                     dtype=torch.int32, device=self.device)])
+        tk = time.perf_counter()
+        winner_t, share_t = majority_vote(flat_slots, flat_tracks, self.table.capacity, n_tracks,
+                                          weights, self.pairs)
+        kernel_s += time.perf_counter() - tk
+        winner, share = winner_t.cpu().numpy(), share_t.cpu().numpy()
+        if cfg.persistent:
+            seen = winner >= 0
+            self.memory[seen] = winner[seen]
+
+        labels, confidence = [], []
+        for t in range(len(frames)):
+            s = slots[t]
+            has_vox = s >= 0
+            refined = tracks[t].copy()
+            vox_label = np.where(has_vox, winner[np.maximum(s, 0)], -1)
+            take = has_vox & (vox_label >= 0) & ((refined >= 0) | cfg.fill_void)
+            refined[take] = vox_label[take]
+            conf = np.where(take, share[np.maximum(s, 0)], 0.0).astype(np.float32)
+            labels.append(self._to_labels(refined.reshape(h, w)))
+            confidence.append(conf.reshape(h, w))
+        return LiftResult(labels, confidence, time.perf_counter() - start, kernel_s,
+                          int((keys != torch.iinfo(torch.int64).max).sum()))
+
+    def _associate(self, pl: PanopticLabels, slots: np.ndarray) -> np.ndarray:
+        """Track of every pixel of one frame (-1 = void); updates the voxel memory and class votes."""
+        local, cats, things = _segment_index(pl)
+        out = np.full(local.shape, -1, dtype=np.int64)
+        n_seg = len(cats)
+        if n_seg == 0:
+            return out
+        labelled = local >= 0
+        vox_track = np.where(slots >= 0, self.memory[np.maximum(slots, 0)], -1)
+        known = labelled & (vox_track >= 0)
+        n_tr = max(len(self.track_thing), 1)
+        overlap = np.bincount(local[known] * n_tr + vox_track[known], minlength=n_seg * n_tr).reshape(n_seg, n_tr)
+        sizes = np.bincount(local[labelled], minlength=n_seg)
+        seg_track = np.full(n_seg, -1, dtype=np.int64)
+        for j in np.argsort(-sizes, kind="stable"):
+            if sizes[j] == 0:
+                continue
+            n_known = overlap[j].sum()
+            best = int(overlap[j].argmax()) if n_known else -1
+            if (best >= 0 and overlap[j, best] >= self.cfg.min_pixels
+                    and overlap[j, best] >= self.cfg.min_overlap * n_known
+                    and self.track_thing[best] == bool(things[j])):
+                seg_track[j] = best
+            else:
+                seg_track[j] = self._new_track(bool(things[j]))
+            votes = self.class_votes[seg_track[j]]
+            votes[int(cats[j])] = votes.get(int(cats[j]), 0) + int(sizes[j])
+        out[labelled] = seg_track[local[labelled]]
+        first = labelled & (slots >= 0) & (vox_track < 0)
+        self.memory[slots[first]] = out[first]
+        return out
+
+    def track_class(self, track: int) -> int:
+        votes = self.class_votes[track]
+        return max(votes, key=lambda c: (votes[c], -c))
+
+    def _to_labels(self, refined: np.ndarray) -> PanopticLabels:
+        present = np.unique(refined[refined >= 0])
+        segments = {int(t) + 1: Segment(int(t) + 1, self.track_class(int(t))) for t in present}
+        return PanopticLabels((refined + 1).astype(np.int32), segments, self.categories)

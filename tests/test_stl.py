@@ -1,0 +1,150 @@
+"""STL: the Taichi voxel hash against numpy, and label agreement across overlapping views."""
+
+import numpy as np
+import pytest
+import torch
+
+from panotaichi.config import STLConfig
+from panotaichi.stl import EMPTY, KeyTable, SpatialTemporalLifting, majority_vote, voxel_keys
+from panotaichi.types import Category, Frame, Intrinsics, PanopticLabels, Segment
+
+
+def _check_table(table: KeyTable, keys: np.ndarray, slots: np.ndarray) -> None:
+    tab = table.table.numpy()
+    valid = keys != EMPTY
+    assert (slots[~valid] == -1).all()
+    assert (tab[slots[valid]] == keys[valid]).all()  # every key found in its slot
+    stored = tab[tab != EMPTY]
+    assert len(stored) == len(np.unique(stored))  # no key twice
+    assert set(stored.tolist()) == set(np.unique(keys[valid]).tolist())
+
+
+def test_hash_matches_numpy_unique_with_collisions():
+    rng = np.random.default_rng(0)
+    # few distinct keys, many repeats, plus keys that share a home slot modulo small tables
+    keys = np.concatenate([rng.integers(0, 3000, 40_000), rng.integers(-(1 << 40), 1 << 40, 500),
+                           np.full(50, EMPTY)]).astype(np.int64)
+    rng.shuffle(keys)
+    table = KeyTable(64)  # far too small: must grow
+    slots = table.insert(torch.from_numpy(keys)).numpy()
+    _check_table(table, keys, slots)
+    # same key -> same slot, distinct keys -> distinct slots: the slot is np.unique's inverse up to renaming
+    _, inv = np.unique(keys[keys != EMPTY], return_inverse=True)
+    pairs = np.unique(np.stack([inv, slots[keys != EMPTY]]), axis=1)
+    assert pairs.shape[1] == inv.max() + 1
+
+
+def test_hash_fills_to_capacity_then_grows():
+    rng = np.random.default_rng(1)
+    table = KeyTable(256)
+    keys = rng.choice(1 << 30, size=256, replace=False).astype(np.int64)
+    slots = table.insert(torch.from_numpy(np.repeat(keys, 3)), max_load=3.0).numpy()
+    assert table.capacity == 256 and table.occupied() == 256  # every slot used, no growth
+    _check_table(table, np.repeat(keys, 3), slots)
+    old_slots = slots[::3]
+    more = np.concatenate([keys, [(1 << 31) + 7]]).astype(np.int64)
+    slots = table.insert(torch.from_numpy(more), max_load=3.0).numpy()  # one key too many: overflow -> grow
+    assert table.capacity == 512
+    _check_table(table, more, slots)
+    moved = table.remap(torch.arange(256), fill=-1).numpy()  # slot-aligned data follows the rehash
+    np.testing.assert_array_equal(moved[slots[:256]], old_slots)
+    assert (moved >= 0).sum() == 256
+
+
+def test_majority_vote_matches_numpy():
+    rng = np.random.default_rng(2)
+    slots = rng.integers(-1, 300, 20_000)
+    labels = rng.integers(-1, 6, 20_000)
+    label, share = majority_vote(torch.from_numpy(slots), torch.from_numpy(labels), 300, 6)
+    ok = (slots >= 0) & (labels >= 0)
+    hist = np.zeros((300, 6), np.int64)
+    np.add.at(hist, (slots[ok], labels[ok]), 1)
+    label, share = label.numpy(), share.numpy()
+    has = hist.sum(1) > 0
+    assert (label[~has] == -1).all()
+    np.testing.assert_array_equal(hist[has, label[has]], hist[has].max(1))  # a most frequent label
+    np.testing.assert_allclose(share[has], hist[has].max(1) / hist[has].sum(1), rtol=1e-6)
+
+
+def test_voxel_keys_match_numpy_backprojection():
+    rng = np.random.default_rng(3)
+    intr = Intrinsics(50.0, 52.0, 15.5, 11.5, 32, 24)
+    depth = rng.uniform(0.5, 3.0, (2, 24, 32)).astype(np.float32)
+    depth[0, :3] = 0
+    c2w = np.stack([np.eye(4), np.eye(4)]).astype(np.float32)
+    c2w[1, :3, 3] = (0.3, -0.2, 0.1)
+    keys = voxel_keys(torch.from_numpy(depth), torch.from_numpy(c2w), intr.K, 0.07).numpy()
+    r, c = np.mgrid[:24, :32]
+    for t in range(2):
+        d = depth[t]
+        cam = np.stack([(c - intr.cx) / intr.fx * d, (r - intr.cy) / intr.fy * d, d], -1).reshape(-1, 3)
+        world = cam @ c2w[t, :3, :3].T.astype(np.float64) + c2w[t, :3, 3]
+        v = np.floor(world / 0.07).astype(np.int64) + (1 << 20)
+        ref = (v[:, 0] << 42) | (v[:, 1] << 21) | v[:, 2]
+        ref[d.reshape(-1) == 0] = EMPTY
+        got = keys[t * 768:(t + 1) * 768]
+        # float32 vs float64 may put a point right on a voxel face into the neighbour
+        assert (got == ref).mean() > 0.99
+
+
+CATS = {1: Category(1, "wall", False), 5: Category(5, "table", True), 6: Category(6, "chair", True),
+        7: Category(7, "sofa", True)}
+
+
+def _plane_view(shift_px: int, ids: np.ndarray, segs: dict[int, int], index: int) -> tuple[Frame, np.ndarray]:
+    """A camera looking at the plane z = 2, moved sideways by `shift_px` pixels' worth."""
+    intr = Intrinsics(40.0, 40.0, 19.5, 14.5, 40, 30)
+    depth = np.full((30, 40), 2.0, np.float32)
+    pose = np.eye(4)
+    pose[0, 3] = shift_px * 2.0 / 40.0
+    labels = PanopticLabels(ids.astype(np.int32), {i: Segment(i, c) for i, c in segs.items()}, CATS)
+    frame = Frame(index, index, float(index), f"f{index}", np.zeros((30, 40, 3), np.uint8), depth, intr,
+                  pose_gt=pose, pseudo_labels=labels)
+    return frame, pose
+
+
+def _world_columns(shift_px: int) -> np.ndarray:
+    return np.arange(40) + shift_px  # world column of each image column (plane parallel to image)
+
+
+@pytest.mark.parametrize("persistent", [False, True])
+def test_stl_makes_inconsistent_views_agree(persistent):
+    # world: columns < 30 are a chair, >= 30 a table. Each view numbers them differently, one view
+    # calls the chair a sofa, one view misses part of the table (void) and one bleeds the chair
+    # into the table.
+    views = []
+    for t, (shift, chair_id, table_id, chair_cls) in enumerate([(0, 3, 9, 6), (4, 12, 2, 7), (8, 5, 6, 6)]):
+        wc = _world_columns(shift)
+        ids = np.where(wc < 30, chair_id, table_id)[None].repeat(30, 0)
+        if t == 1:
+            ids[:, (wc >= 30) & (wc < 34)] = 0  # void
+        if t == 2:
+            ids[:10, (wc >= 30) & (wc < 32)] = chair_id  # bleeding
+        views.append(_plane_view(shift, ids, {chair_id: chair_cls, table_id: 5}, t))
+    stl = SpatialTemporalLifting(STLConfig(voxel_size=0.05, persistent=persistent, min_pixels=5), CATS)
+    res = stl(views)
+    for lab, (frame, _) in zip(res.labels, views):
+        wc = _world_columns(int(round(frame.pose_gt[0, 3] * 20)))
+        sem = lab.semantic()
+        chair_px = lab.ids[:, wc < 29]
+        table_px = lab.ids[:, wc >= 31]
+        assert len(np.unique(chair_px)) == 1 and len(np.unique(table_px)) == 1
+        assert (sem[:, wc < 29] == 6).all()  # the flicker to sofa is voted away
+        assert (sem[:, wc >= 31] == 5).all()  # voids filled, bleeding removed
+    ids0 = res.labels[0].ids[15, 10]
+    assert all(lab.ids[15, 10 - 4 * t] == ids0 for t, lab in enumerate(res.labels))  # same id across views
+    assert res.points == 3 * 30 * 40
+
+
+def test_stl_persistent_keeps_ids_over_windows():
+    views = [_plane_view(s, np.where(_world_columns(s) < 30, 4 + t, 20 + t)[None].repeat(30, 0),
+                         {4 + t: 6, 20 + t: 5}, t) for t, s in enumerate([0, 3, 6, 9])]
+    stl = SpatialTemporalLifting(STLConfig(persistent=True, min_pixels=5), CATS)
+    first = stl(views[:2]).labels
+    second = stl(views[2:]).labels
+    chair_first = first[0].ids[5, 0]
+    chair_second = second[1].ids[5, 0]  # world column 9: the chair in both windows
+    assert chair_first == chair_second
+    fresh = SpatialTemporalLifting(STLConfig(persistent=False, min_pixels=5), CATS)
+    fresh(views[:2])
+    assert len(fresh.track_thing) == 2  # a fresh memory per call: 2 tracks for 2 objects
