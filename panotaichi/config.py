@@ -132,6 +132,33 @@ class EvalConfig:
 @dataclass(frozen=True)
 class Config:
     backend: BackendConfig = field(default_factory=BackendConfig)
+    max_time_diff: float = 0.01  # trajectory association tolerance, in the timestamps' unit (evo's default)
+    id_gap: int = 10  # frames between the two views of the cross-view id consistency
+    covisible_depth_tol: float = 0.05  # relative depth agreement that makes a pixel co-visible
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """`panotaichi synth`: the scene, and the rates of the 2D label-noise model at --noise 1
+    (every probability and amplitude is multiplied by --noise, probabilities capped at 1)."""
+
+    seed: int = 0
+    frames: int = 300
+    size: str = "320x240"
+    noise: float = 1.0
+    miss_small: float = 0.5  # P(a thing under small_area of the image is missed -> void)
+    small_area: float = 0.01  # fraction of the image
+    miss_any: float = 0.05  # P(any thing is missed)
+    merge: float = 0.3  # P(two touching things are merged into one segment)
+    split: float = 0.2  # P(a thing is split in two along a random line)
+    confuse_thing: float = 0.2  # P(a thing's class flips to a confusable one, drawn per frame)
+    confuse_stuff: float = 0.05
+    morph: float = 0.3  # P(a thing is eroded or dilated)
+    morph_px: float = 3.0  # largest erosion / dilation radius, pixels at 320 wide
+    warp_px: float = 2.5  # boundary wobble amplitude (a smooth random displacement), pixels at 320 wide
+    boundary_void: float = 0.3  # P(a frame gets a one-pixel void band along its boundaries)
+    spurious: float = 1.0  # mean number of hallucinated segments per frame
+    min_area: float = 0.0004  # segments under this fraction of the image are dropped (times --noise)
     reader: ReaderConfig = field(default_factory=ReaderConfig)
     map: MapConfig = field(default_factory=MapConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
@@ -147,6 +174,7 @@ class Config:
         return dataclasses.asdict(self)
 
 
+    synth: SynthConfig = field(default_factory=SynthConfig)
 # Per-dataset presets (SplaTAM's settings where it has them).
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "replica": {"tracking": {"iterations": 40}, "mapping": {"iterations": 60}},
