@@ -210,7 +210,7 @@ def _read_tum_list(path: Path) -> list[tuple[float, str]]:
     return out
 
 
-def _nearest(stamps: list[float], t: float) -> int:
+def nearest_index(stamps: list[float], t: float) -> int:
     """Index of the stamp nearest t in a sorted list."""
     i = bisect.bisect_left(stamps, t)
     if i == 0:
@@ -243,12 +243,12 @@ class TumSource(Source):
         dep_t = [t for t, _ in dep]
         self.entries = []
         for i, (t, name) in enumerate(rgb):
-            j = _nearest(dep_t, t)
+            j = nearest_index(dep_t, t)
             if abs(dep_t[j] - t) > TUM_MAX_DT:
                 continue
             pose = None
             if self.has_poses:
-                k = _nearest(gt_t, t)
+                k = nearest_index(gt_t, t)
                 if abs(gt_t[k] - t) > TUM_MAX_DT:
                     continue
                 pose = (gt_line[k], gt_vals[k])

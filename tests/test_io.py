@@ -1,0 +1,311 @@
+"""Scene readers on tiny synthetic scenes written in every file layout; options; prefetching.
+
+The scenes look at a tilted plane whose depth is known in closed form for any camera pose, so
+a reader's pose convention is checked by moving frame 0's depth points into the last frame.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from panotaichi.config import ReaderConfig
+from panotaichi.errors import InputError
+from panotaichi.geometry import make_pose, rotmat_to_quat
+from panotaichi.io import detect_layout, open_scene
+from panotaichi.io.labels import PanopticWriter
+from panotaichi.io.prefetch import Prefetcher
+from panotaichi.types import Category, Intrinsics, Segment
+from tests.test_io_real import reprojection_error
+
+W, H = 32, 24
+K = Intrinsics(30.0, 30.0, (W - 1) / 2, (H - 1) / 2, W, H)
+PLANE_N = np.array([0.2, -0.1, 1.0]) / np.linalg.norm([0.2, -0.1, 1.0])
+PLANE_D = 2.0  # points X with n.X = d
+CATS = {1: Category(1, "wall", False, (200, 200, 200)), 5: Category(5, "chair", True, (255, 0, 0))}
+
+
+def _rot(ax: float, ay: float) -> np.ndarray:
+    cx, sx, cy, sy = np.cos(ax), np.sin(ax), np.cos(ay), np.sin(ay)
+    return np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]]) @ np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+
+
+def plane_depth(K: Intrinsics, T: np.ndarray) -> np.ndarray:
+    """(H,W) depth of the plane seen by a camera with camera-to-world pose T (4,4)."""
+    u, v = np.meshgrid(np.arange(K.width), np.arange(K.height))
+    rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u, dtype=float)], -1)  # z = 1
+    c = T[:3, 3]
+    s = (PLANE_D - PLANE_N @ c) / (rays @ (T[:3, :3].T @ PLANE_N))  # ray length in units of z
+    return s.astype(np.float32)
+
+
+def make_frames(n: int, K: Intrinsics = K):
+    """n (colour (H,W,3) uint8, depth (H,W) float32 m, pose c2w (4,4)) along a small arc."""
+    rng = np.random.default_rng(0)
+    out = []
+    for i in range(n):
+        T = make_pose(_rot(0.02 * i, -0.03 * i), np.array([0.03 * i, -0.01 * i, 0.02 * i]))
+        color = rng.integers(0, 256, (K.height, K.width, 3), dtype=np.uint8)
+        out.append((color, plane_depth(K, T), T))
+    return out
+
+
+def _png(path, img) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assert cv2.imwrite(str(path), img)
+
+
+def _bgr(rgb):
+    return np.ascontiguousarray(rgb[..., ::-1])
+
+
+def write_replica(root, frames, cam_params=True):
+    for i, (c, d, _) in enumerate(frames):
+        _png(root / "results" / f"frame{i:06d}.jpg", _bgr(c))
+        _png(root / "results" / f"depth{i:06d}.png", np.round(d * 6553.5).astype(np.uint16))
+    (root / "traj.txt").write_text("".join(" ".join(f"{v:.17g}" for v in T.ravel()) + "\n" for _, _, T in frames))
+    if cam_params:
+        (root / "cam_params.json").write_text(json.dumps({"camera": {
+            "w": K.width, "h": K.height, "fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy, "scale": 6553.5}}))
+    return root
+
+
+def write_7scenes(root, frames):
+    root.mkdir(parents=True, exist_ok=True)
+    for i, (c, d, T) in enumerate(frames):
+        _png(root / f"frame-{i:06d}.color.png", _bgr(c))
+        _png(root / f"frame-{i:06d}.depth.png", np.round(d * 1000).astype(np.uint16))
+        np.savetxt(root / f"frame-{i:06d}.pose.txt", T)
+    np.savetxt(root / "camera-intrinsics.txt", K.K)
+    return root
+
+
+def write_tum(root, frames, dt_depth=0.004):
+    """Colour at 30 Hz from t=100, depth slightly later, ground truth at 100 Hz (an offset quarter period)."""
+    root.mkdir(parents=True, exist_ok=True)
+    rgb, dep = ["# colour images"], ["# depth images"]
+    gt = ["# timestamp tx ty tz qx qy qz qw"]
+    for i, (c, d, T) in enumerate(frames):
+        t = 100.0 + i / 30
+        _png(root / "rgb" / f"{t:.6f}.png", _bgr(c))
+        _png(root / "depth" / f"{t + dt_depth:.6f}.png", np.round(d * 5000).astype(np.uint16))
+        rgb.append(f"{t:.6f} rgb/{t:.6f}.png")
+        dep.append(f"{t + dt_depth:.6f} depth/{t + dt_depth:.6f}.png")
+        q = rotmat_to_quat(T[:3, :3])
+        gt.append(f"{t - 0.001:.6f} " + " ".join(f"{v:.12f}" for v in (*T[:3, 3], *q)))
+        # A decoy pose 9 ms later: the nearest-in-time rule must not pick it.
+        gt.append(f"{t + 0.009:.6f} 5 5 5 0 0 0 1")
+    (root / "rgb.txt").write_text("\n".join(rgb) + "\n")
+    (root / "depth.txt").write_text("\n".join(dep) + "\n")
+    (root / "groundtruth.txt").write_text("\n".join(gt) + "\n")
+    (root / "intrinsics.txt").write_text(f"{K.fx} {K.fy} {K.cx} {K.cy}\n")
+    return root
+
+
+def write_scannet(root, frames, color_scale=2):
+    for i, (c, d, T) in enumerate(frames):
+        big = cv2.resize(_bgr(c), (W * color_scale, H * color_scale), interpolation=cv2.INTER_NEAREST)
+        _png(root / "color" / f"{i}.jpg", big)
+        _png(root / "depth" / f"{i}.png", np.round(d * 1000).astype(np.uint16))
+        (root / "pose").mkdir(exist_ok=True)
+        np.savetxt(root / "pose" / f"{i}.txt", T)
+    (root / "intrinsic").mkdir()
+    K4 = np.eye(4)
+    K4[:3, :3] = K.K
+    np.savetxt(root / "intrinsic" / "intrinsic_depth.txt", K4)
+    return root
+
+
+def write_labels(root, names, sub="panoptic_gt", size=(W, H)):
+    """Two segments per frame: a wall on the left half, a chair (instance 7) on the right."""
+    w = PanopticWriter(root / sub, CATS)
+    for name in names:
+        ids = np.zeros((size[1], size[0]), np.int32)
+        ids[:, : size[0] // 2] = 1
+        ids[:, size[0] // 2:] = 7
+        w.write(name, ids, {1: Segment(1, 1), 7: Segment(7, 5)})
+    w.close()
+
+
+# ------------------------------------------------------------------------------------------ layouts
+
+
+@pytest.mark.parametrize("layout,writer,lossless", [
+    ("replica", write_replica, False), ("7scenes", write_7scenes, True),
+    ("tum", write_tum, True), ("scannet", write_scannet, False)])
+def test_layout_roundtrip(tmp_path, layout, writer, lossless):
+    frames = make_frames(6)
+    root = writer(tmp_path / f"rgbd_{layout}", frames)
+    assert detect_layout(root) == layout
+    scene = open_scene(root, ReaderConfig())
+    assert scene.layout == layout and len(scene) == 6 and scene.has_poses
+    assert scene.intrinsics == K
+    got = list(scene)
+    assert [f.index for f in got] == list(range(6))
+    for f, (c, d, T) in zip(got, frames):
+        assert f.color.dtype == np.uint8 and f.color.shape == (H, W, 3)
+        assert f.depth.dtype == np.float32 and f.depth.shape == (H, W)
+        if lossless:
+            assert np.array_equal(f.color, c)
+        else:  # JPEG: the random texture survives only roughly, but its channels must not swap
+            assert np.corrcoef(f.color.ravel().astype(float), c.ravel())[0, 1] > 0.5
+        assert np.allclose(f.depth, d, atol=1e-3)  # quantisation of the uint16 PNG
+        assert np.allclose(f.pose_gt, T, atol=1e-9)
+    assert reprojection_error(got[0], got[-1]) < 0.005
+
+
+def test_frame_ids_timestamps_and_names(tmp_path):
+    frames = make_frames(3)
+    tum = open_scene(write_tum(tmp_path / "tum", frames))
+    f = tum.frame(1)
+    assert f.timestamp == pytest.approx(100 + 1 / 30, abs=1e-6) and f.frame_id == 1
+    assert f.name == f"{100 + 1 / 30:.6f}"
+    seven = open_scene(write_7scenes(tmp_path / "7s", frames)).frame(2)
+    assert (seven.frame_id, seven.timestamp, seven.name) == (2, 2.0, "frame-000002")
+    rep = open_scene(write_replica(tmp_path / "rep", frames)).frame(2)
+    assert (rep.frame_id, rep.timestamp, rep.name) == (2, 2.0, "frame000002")
+
+
+def test_tum_intrinsics_from_freiburg_name(tmp_path):
+    root = write_tum(tmp_path / "rgbd_dataset_freiburg3_office", make_frames(2, Intrinsics(535.4, 539.2, 320.1, 247.6, W, H)))
+    (root / "intrinsics.txt").unlink()
+    K3 = open_scene(root).intrinsics
+    assert (K3.fx, K3.fy, K3.cx, K3.cy) == (535.4, 539.2, 320.1, 247.6)
+    other = write_tum(tmp_path / "mystery", make_frames(2))
+    (other / "intrinsics.txt").unlink()
+    with pytest.raises(InputError, match="mystery: cannot tell the camera.*freiburg"):
+        open_scene(other)
+
+
+def test_tum_pairs_nearest_depth_and_drops_unmatched(tmp_path):
+    root = write_tum(tmp_path / "tum", make_frames(3), dt_depth=10.0)  # every depth too far in time
+    with pytest.raises(InputError, match="no colour frame has a depth frame and a pose"):
+        open_scene(root)
+
+
+def test_scannet_colour_resized_to_depth(tmp_path):
+    frames = make_frames(2)
+    scene = open_scene(write_scannet(tmp_path / "scan", frames, color_scale=2))
+    f = scene.frame(0)
+    assert f.color.shape == (H, W, 3) and scene.intrinsics == K
+
+
+def test_replica_default_camera_and_center_fix(tmp_path):
+    root = write_replica(tmp_path / "rep", make_frames(2), cam_params=False)
+    with pytest.raises(InputError, match="no cam_params.json.*32x24.*1200x680"):
+        open_scene(root)
+    write_replica(tmp_path / "rep", make_frames(2))
+    fixed = open_scene(root, ReaderConfig(replica_center_fix=True)).intrinsics
+    assert (fixed.cx, fixed.cy) == (K.cx - 0.5, K.cy - 0.5)
+
+
+def test_format_forced(tmp_path):
+    root = write_7scenes(tmp_path / "s", make_frames(2))
+    assert open_scene(root, ReaderConfig(format="7scenes")).layout == "7scenes"
+    with pytest.raises(InputError, match="not a Replica scene"):
+        open_scene(root, ReaderConfig(format="replica"))
+
+
+# ------------------------------------------------------------------------------------------ options
+
+
+def test_start_stride_max_frames(tmp_path):
+    root = write_7scenes(tmp_path / "s", make_frames(10))
+    scene = open_scene(root, ReaderConfig(start=1, stride=3, max_frames=2))
+    assert len(scene) == 2 and scene.native_frames == 10
+    assert [(f.index, f.frame_id) for f in scene] == [(0, 1), (1, 4)]
+    assert [f.frame_id for f in open_scene(root, ReaderConfig(start=7))] == [7, 8, 9]
+    with pytest.raises(Exception, match="--start 10 is past the last frame"):
+        open_scene(root, ReaderConfig(start=10))
+
+
+def test_resize_size_and_scale(tmp_path):
+    frames = make_frames(3)
+    root = write_7scenes(tmp_path / "s", frames)
+    write_labels(root, [f"frame-{i:06d}" for i in range(3)])
+    scene = open_scene(root, ReaderConfig(size="16x12"))
+    assert scene.intrinsics == K.resized(16, 12)
+    f = scene.frame(0)
+    assert f.color.shape == (12, 16, 3) and f.depth.shape == (12, 16) and f.intrinsics == scene.intrinsics
+    # Depth and labels are resized nearest-neighbour: every value is one of the originals.
+    assert np.all(np.isin(f.depth, open_scene(root).frame(0).depth))
+    assert set(np.unique(f.gt_labels.ids)) == {1, 7}
+    # Nearest resampling at half size keeps the plane geometry with the scaled intrinsics.
+    assert reprojection_error(f, scene.frame(2)) < 0.02
+    up = open_scene(root, ReaderConfig(scale=1.5))
+    assert (up.intrinsics.width, up.intrinsics.height) == (48, 36) and up.frame(0).color.shape == (36, 48, 3)
+    with pytest.raises(Exception, match="--size '16by12'"):
+        open_scene(root, ReaderConfig(size="16by12"))
+
+
+def test_labels_beside_scene(tmp_path):
+    root = write_replica(tmp_path / "rep", make_frames(3))
+    write_labels(root, ["frame000000", "frame000002"], sub="panoptic_pred")
+    scene = open_scene(root)
+    assert scene.has_pseudo_labels and not scene.has_gt_labels and set(scene.categories) == {1, 5}
+    labels = [f.pseudo_labels for f in scene]
+    assert labels[1] is None  # frame 1 is not annotated
+    assert labels[0].segments[7].category_id == 5 and labels[2].ids.shape == (H, W)
+
+
+def test_skip_bad_frames(tmp_path, caplog):
+    root = write_7scenes(tmp_path / "s", make_frames(6))
+    (root / "frame-000003.color.png").write_bytes(b"garbage")
+    with pytest.raises(InputError, match=r"frame-000003.color.png: colour image does not decode"):
+        list(open_scene(root))
+    scene = open_scene(root, ReaderConfig(skip_bad_frames=True))
+    with caplog.at_level("WARNING"):
+        got = [f.frame_id for f in scene]
+    assert got == [0, 1, 2, 4, 5] and scene.skipped == 1
+    assert "skipping frame frame-000003" in caplog.text and "does not decode" in caplog.text
+
+
+# ------------------------------------------------------------------------------------------ prefetch
+
+
+def test_prefetch_is_bounded_and_ordered():
+    produced = []
+
+    def load(i):
+        produced.append(i)
+        return i * i
+
+    pf = Prefetcher(load, range(50), depth=3)
+    out = []
+    for i, result, err in pf:
+        time.sleep(0.002)
+        # The thread may hold one decoded item while it waits on the full queue.
+        assert len(produced) - len(out) <= 3 + 2
+        out.append(result)
+    assert out == [i * i for i in range(50)]
+    pf.close()
+
+
+def test_prefetch_close_early_stops_thread():
+    pf = Prefetcher(lambda i: np.zeros(1000), iter(range(10**9)), depth=2)
+    next(iter(pf))
+    pf.close()
+    assert not pf.alive
+
+
+def test_prefetch_error_reraised_in_consumer(tmp_path):
+    root = write_7scenes(tmp_path / "s", make_frames(4))
+    scene = open_scene(root, ReaderConfig(skip_bad_frames=True))
+    scene._src.load = lambda e: 1 / 0  # a programming error, not bad input: never skipped
+    with pytest.raises(ZeroDivisionError):
+        list(scene)
+
+
+def test_scene_iteration_stopped_early_ends_thread(tmp_path):
+    scene = open_scene(write_7scenes(tmp_path / "s", make_frames(8)), ReaderConfig(prefetch=2))
+    it = iter(scene)
+    next(it)
+    assert any(t.name == "panotaichi-prefetch" for t in threading.enumerate())
+    it.close()
+    scene.close()
+    assert not any(t.name == "panotaichi-prefetch" for t in threading.enumerate())

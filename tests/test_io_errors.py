@@ -1,0 +1,139 @@
+"""Every bad input a user can hand the readers gets one InputError naming the file and the fault."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from panotaichi.errors import InputError
+from panotaichi.io import open_scene
+from panotaichi.io.labels import encode_ids
+from tests.test_io import make_frames, write_labels, write_replica, write_7scenes
+
+
+@pytest.fixture
+def seven(tmp_path):
+    return write_7scenes(tmp_path / "seven", make_frames(4))
+
+
+@pytest.fixture
+def replica(tmp_path):
+    return write_replica(tmp_path / "rep", make_frames(4))
+
+
+def _frame_error(root, i=2):
+    scene = open_scene(root)
+    with pytest.raises(InputError) as e:
+        scene.frame(i)
+    return str(e.value)
+
+
+def test_folder_matching_no_layout(tmp_path):
+    (tmp_path / "stuff").mkdir()
+    (tmp_path / "stuff" / "notes.txt").write_text("hi")
+    with pytest.raises(InputError) as e:
+        open_scene(tmp_path / "stuff")
+    msg = str(e.value)
+    assert msg.startswith(f"{tmp_path / 'stuff'}: no known scene layout; looked for")
+    for sign in ("results/frame%06d.jpg", "rgb.txt and depth.txt", "frame-%06d.color.jpg", "color/ and depth/",
+                 ".mcap"):
+        assert sign in msg
+    with pytest.raises(InputError, match="scene not found"):
+        open_scene(tmp_path / "nowhere")
+
+
+def test_missing_image(seven):
+    (seven / "frame-000002.depth.png").unlink()
+    assert _frame_error(seven) == f"{seven / 'frame-000002.depth.png'}: image not found"
+
+
+def test_corrupt_image(replica):
+    (replica / "results" / "frame000002.jpg").write_bytes(b"\x00" * 100)
+    assert _frame_error(replica) == f"{replica / 'results' / 'frame000002.jpg'}: colour image does not decode"
+
+
+def test_truncated_jpeg(replica):
+    path = replica / "results" / "frame000002.jpg"
+    path.write_bytes(path.read_bytes()[:-200])
+    assert _frame_error(replica) == f"{path}: truncated JPEG (no end-of-image marker)"
+
+
+def test_depth_not_16bit(seven):
+    path = seven / "frame-000002.depth.png"
+    cv2.imwrite(str(path), np.zeros((24, 32, 3), np.uint8))
+    assert "frame-000002.depth.png: depth must be a single-channel 16-bit PNG" in _frame_error(seven)
+
+
+def test_depth_of_wrong_size(seven):
+    path = seven / "frame-000002.depth.png"
+    cv2.imwrite(str(path), np.ones((12, 16), np.uint16))
+    assert _frame_error(seven) == f"{path}: depth is 16x12 but the colour image is 32x24"
+
+
+def test_colour_of_wrong_size(seven):
+    path = seven / "frame-000002.color.png"
+    cv2.imwrite(str(path), np.zeros((12, 16, 3), np.uint8))
+    assert _frame_error(seven) == f"{path}: image is 16x12 but the scene's camera is 32x24"
+
+
+def test_pose_with_nan(seven, replica):
+    path = seven / "frame-000002.pose.txt"
+    T = np.loadtxt(path)
+    T[0, 3] = np.nan
+    np.savetxt(path, T)
+    assert _frame_error(seven) == f"{path}: pose has NaN or inf"
+    lines = (replica / "traj.txt").read_text().splitlines()
+    tokens = lines[2].split()
+    lines[2] = " ".join(tokens[:3] + ["nan"] + tokens[4:])
+    (replica / "traj.txt").write_text("\n".join(lines) + "\n")
+    assert _frame_error(replica) == f"{replica / 'traj.txt'}: line 3: pose has NaN or inf"
+
+
+def test_pose_not_rigid(seven):
+    path = seven / "frame-000001.pose.txt"
+    np.savetxt(path, np.diag([2.0, 1, 1, 1]))
+    assert "frame-000001.pose.txt: pose is not a rigid transform" in _frame_error(seven, 1)
+
+
+def test_truncated_traj(replica):
+    traj = replica / "traj.txt"
+    lines = traj.read_text().splitlines()
+    traj.write_text("\n".join(lines[:3]) + "\n")
+    with pytest.raises(InputError, match=r"traj.txt: truncated: 3 poses for 4 frames"):
+        open_scene(replica)
+    traj.write_text("\n".join(lines[:2] + [" ".join(lines[2].split()[:15])] + lines[3:]) + "\n")
+    with pytest.raises(InputError, match=r"traj.txt: line 3: expected 16 numbers \(a row-major 4x4\), found 15"):
+        open_scene(replica)
+
+
+def test_labels_that_do_not_decode(replica):
+    write_labels(replica, [f"frame{i:06d}" for i in range(4)], sub="panoptic_pred")
+    path = replica / "panoptic_pred" / "frame000002.png"
+    path.write_bytes(b"not a png")
+    assert _frame_error(replica) == f"{path}: label image does not decode as an 8-bit RGB PNG"
+    (replica / "panoptic_pred" / "panoptic.json").write_text("[1, 2")
+    with pytest.raises(InputError, match="panoptic.json: not a COCO panoptic JSON"):
+        open_scene(replica)
+
+
+def test_label_ids_missing_from_json(replica):
+    write_labels(replica, [f"frame{i:06d}" for i in range(4)])
+    path = replica / "panoptic_gt" / "frame000002.png"
+    ids = np.ones((24, 32), np.int64)
+    ids[0, 0] = 99
+    cv2.imwrite(str(path), encode_ids(ids)[..., ::-1])
+    assert _frame_error(replica) == f"{path}: segment ids [99] are not in panoptic.json"
+
+
+def test_label_of_wrong_shape(replica):
+    write_labels(replica, [f"frame{i:06d}" for i in range(4)], size=(10, 30))
+    assert "label image is 10x30, which does not fit frames of 32x24" in _frame_error(replica)
+
+
+def test_bad_cam_params(replica):
+    (replica / "cam_params.json").write_text(json.dumps({"camera": {"w": 32}}))
+    with pytest.raises(InputError, match=r"cam_params.json: expected"):
+        open_scene(replica)
