@@ -127,6 +127,9 @@ class RecordConfig:
 @dataclass(frozen=True)
 class EvalConfig:
     eval_every: int = 1
+    max_time_diff: float = 0.01  # trajectory association tolerance, in the timestamps' unit (evo's default)
+    id_gap: int = 10  # frames between the two views of the cross-view id consistency
+    covisible_depth_tol: float = 0.05  # relative depth agreement that makes a pixel co-visible
 
 
 @dataclass(frozen=True)

@@ -13,8 +13,6 @@ counts, never the frames themselves.
 
 from __future__ import annotations
 
-from collections import deque
-
 import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -514,30 +512,40 @@ class IdConsistencyAccumulator:
     """Cross-view id consistency: for frame pairs `gap` apart, the share of co-visible labelled
     pixels whose ids agree after the best one-to-one matching of the two frames' ids.
 
-    Keeps only the last `gap` frames. `share` is pixel-weighted over all pairs; `mean_pair`
-    averages the per-pair shares.
+    Frames are keyed by their index, so a frame missing from a sequence only drops its own pairs;
+    the frames of the last `gap` indices are kept. `share` is pixel-weighted over all pairs;
+    `mean_pair` averages the per-pair shares.
     """
 
     def __init__(self, K: np.ndarray, gap: int = 10, rel_tol: float = 0.05):
+        if gap < 1:
+            raise ValueError(f"id consistency gap must be >= 1, got {gap}")
         self.K = np.asarray(K, np.float64)
         self.gap = int(gap)
         self.rel_tol = rel_tol
-        self._window: deque = deque(maxlen=self.gap)
+        self._recent: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._next = 0
         self.agree = 0
         self.total = 0
         self._pair_shares: list[float] = []
 
-    def update(self, ids: np.ndarray, depth: np.ndarray, pose: np.ndarray) -> None:
-        """ids (H,W) segment ids (0 = void), depth (H,W) metres, pose (4,4) camera-to-world."""
-        if len(self._window) == self.gap:
-            ids_a, depth_a, pose_a = self._window[0]
+    def update(self, ids: np.ndarray, depth: np.ndarray, pose: np.ndarray, index: int | None = None) -> None:
+        """ids (H,W) segment ids (0 = void), depth (H,W) metres, pose (4,4) camera-to-world;
+        index: the frame's position in the sequence (default: one after the previous)."""
+        index = self._next if index is None else int(index)
+        self._next = index + 1
+        earlier = self._recent.get(index - self.gap)
+        if earlier is not None:
+            ids_a, depth_a, pose_a = earlier
             src, dst = covisible_correspondences(depth_a, pose_a, depth, pose, self.K, self.rel_tol)
-            agree, total = id_agreement(ids_a.ravel()[src], ids.ravel()[dst])
+            agree, total = id_agreement(ids_a.ravel()[src], np.asarray(ids).ravel()[dst])
             if total:
                 self.agree += agree
                 self.total += total
                 self._pair_shares.append(agree / total)
-        self._window.append((np.asarray(ids), np.asarray(depth), np.asarray(pose)))
+        self._recent[index] = (np.asarray(ids), np.asarray(depth), np.asarray(pose))
+        for old in [i for i in self._recent if i <= index - self.gap]:
+            del self._recent[old]
 
     def result(self) -> dict:
         return {
