@@ -94,6 +94,14 @@ class PanopticConfig:
     lr_head: float = 1e-3
     confidence_threshold: float = 0.5
     overlap_threshold: float = 0.8
+    iterations: int = 30  # per lifting call after the warm-up
+    no_object_weight: float = 0.1  # CE weight of the no-object class (MaskFormer's eos_coef)
+    sample_pixels: int = 4096  # labelled pixels drawn per iteration for matching cost and loss
+    min_target_pixels: int = 16  # smaller target segments are ignored
+    lr_sem_radius: float = 1e-3
+    lr_sem_opacity: float = 5e-2
+    silhouette_threshold: float = 0.5  # rendered semantic alpha below it is void at inference
+    seed: int = 0
 
 
 @dataclass(frozen=True)

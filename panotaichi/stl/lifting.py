@@ -177,6 +177,17 @@ class SpatialTemporalLifting:
         self.memory[slots[first]] = out[first]
         return out
 
+    def state_dict(self) -> dict:
+        """The voxel table and memory (meaningful with `persistent`) and the tracks' votes."""
+        return {"table": self.table.table.clone(), "memory": torch.from_numpy(self.memory.copy()),
+                "track_thing": list(self.track_thing), "class_votes": [dict(v) for v in self.class_votes]}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.table.table = d["table"].to(self.device).clone()
+        self.memory = d["memory"].numpy().copy()
+        self.track_thing = list(d["track_thing"])
+        self.class_votes = [dict(v) for v in d["class_votes"]]
+
     def track_class(self, track: int) -> int:
         votes = self.class_votes[track]
         return max(votes, key=lambda c: (votes[c], -c))

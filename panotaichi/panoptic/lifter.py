@@ -1,0 +1,211 @@
+"""The lifting stage: STL-refined pseudo-labels train the map's semantic layer and the head.
+
+After each mapping step the pipeline hands `lift` the keyframe window just optimised (current
+frame first, then the keyframes that overlap it most). Its first `stl.frames` views (T) with
+pseudo-labels are refined by STL (`panotaichi.stl`), then the Gaussians' semantic parameters
+(embedding, semantic radius, semantic opacity) and the panoptic head are optimised for a few
+iterations on those T frames: each iteration renders the semantic layer of one of them (round
+robin) and applies the matched CE + dice + focal losses of Eq. 14 (the colour and depth terms
+are the mapping stage's). The first `warmup_frames` frames get `warmup_iterations` each.
+
+`render_panoptic(pose)` renders the semantic layer, runs the head and MaskFormer's panoptic
+post-processing; thing ids are region indices + 1, stable across views.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from panotaichi.config import Config
+from panotaichi.map.gaussians import GaussianMap
+from panotaichi.panoptic.head import PanopticHead
+from panotaichi.panoptic.inference import panoptic_inference
+from panotaichi.panoptic.matching import LossWeights, matched_loss
+from panotaichi.slam.pose import world_to_camera
+from panotaichi.slam.tracking import render_snapshot
+from panotaichi.stl import SpatialTemporalLifting
+from panotaichi.types import Category, Frame, Intrinsics, PanopticLabels, Segment
+
+
+class LiftStats(NamedTuple):
+    loss: float  # mean weighted loss over the call's iterations
+    iterations: int
+    seconds: float
+    stl_seconds: float  # wall time of STL (0 without it)
+    frames: int  # frames with labels the call trained on
+    segments: int  # target segments over those frames
+    ce: float
+    dice: float
+    focal: float
+
+
+class _Target(NamedTuple):
+    pose: np.ndarray  # c2w (4,4)
+    pixels: torch.Tensor  # (L,) flat indices of labelled pixels
+    segment: torch.Tensor  # (L,) target index of each, in [0, G)
+    classes: torch.Tensor  # (G,) class index
+
+
+class PanopticLifter:
+    def __init__(self, cfg: Config, intrinsics: Intrinsics, categories: dict[int, Category], gmap: GaussianMap):
+        self.cfg = cfg
+        self.intrinsics = intrinsics
+        self.categories = categories
+        self.gmap = gmap
+        self.device = gmap.device
+        pc = cfg.panoptic
+        self.class_ids = sorted(categories)
+        self._class_index = {c: i for i, c in enumerate(self.class_ids)}
+        self.isthing = [categories[c].isthing for c in self.class_ids]
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(pc.seed)
+            self.head = PanopticHead(len(self.class_ids), pc.num_regions, pc.hidden).to(self.device)
+        self.head_opt = torch.optim.Adam(self.head.parameters(), lr=pc.lr_head)
+        self.weights = LossWeights(pc.weight_ce, pc.weight_dice, pc.weight_focal, pc.no_object_weight)
+        self.stl = SpatialTemporalLifting(cfg.stl, categories, self.device) if cfg.stl.enabled else None
+        self.seen: set[int] = set()  # indices of frames lifted so far
+        self.gen = torch.Generator().manual_seed(pc.seed)
+        self._leaves: tuple | None = None  # the map's semantic leaves the optimiser below steps
+        self._opt: torch.optim.Adam | None = None
+
+    # -- training -------------------------------------------------------------------------------
+    def _target(self, labels: PanopticLabels, pose: np.ndarray) -> _Target | None:
+        flat = labels.ids.reshape(-1).astype(np.int64)
+        order, classes = [], []
+        for sid, seg in sorted(labels.segments.items()):
+            if seg.category_id in self._class_index:
+                order.append(sid)
+                classes.append(self._class_index[seg.category_id])
+        if not order:
+            return None
+        order_a = np.array(order, dtype=np.int64)
+        pos = np.clip(np.searchsorted(order_a, flat), 0, len(order_a) - 1)
+        seg = np.where(order_a[pos] == flat, pos, -1)
+        area = np.bincount(seg[seg >= 0], minlength=len(order_a))
+        small = area < self.cfg.panoptic.min_target_pixels
+        seg[(seg >= 0) & small[np.maximum(seg, 0)]] = -1
+        kept = np.nonzero(~small)[0]
+        if len(kept) == 0:
+            return None
+        remap = np.full(len(order_a), -1, dtype=np.int64)
+        remap[kept] = np.arange(len(kept))
+        pixels = np.nonzero(seg >= 0)[0]
+        dev = self.device
+        return _Target(np.asarray(pose, np.float64), torch.from_numpy(pixels).to(dev),
+                       torch.from_numpy(remap[seg[pixels]]).to(dev),
+                       torch.tensor(np.array(classes)[kept], dtype=torch.long, device=dev))
+
+    def _semantic_optimizer(self) -> torch.optim.Adam:
+        """Adam over the map's semantic leaves, rebuilt whenever the map re-made them (growth, pruning)."""
+        params = self.gmap.semantic_params()
+        leaves = (params["sem"], params["sem_log_radius"], params["sem_opacity_logit"])
+        if self._leaves is None or any(a is not b for a, b in zip(leaves, self._leaves)):
+            pc = self.cfg.panoptic
+            self._leaves = leaves
+            self._opt = torch.optim.Adam([
+                {"params": [leaves[0]], "lr": pc.lr_semantic},
+                {"params": [leaves[1]], "lr": pc.lr_sem_radius},
+                {"params": [leaves[2]], "lr": pc.lr_sem_opacity},
+            ])
+        return self._opt
+
+    def _render_semantic(self, pose: np.ndarray):
+        """Semantic layer at c2w `pose`, differentiable in the semantic parameters only; caller holds the lock."""
+        snap = self.gmap.activated()
+        snap = snap._replace(means=snap.means.detach(), colors=snap.colors.detach(),
+                             radius=snap.radius.detach(), opacity=snap.opacity.detach())
+        return render_snapshot(snap, world_to_camera(snap.means, pose), self.intrinsics, layers="semantic")
+
+    def _step(self, tgt: _Target):
+        sample = self.cfg.panoptic.sample_pixels
+        pick = torch.randperm(len(tgt.pixels), generator=self.gen)[:sample].to(self.device)
+        pixels, segment = tgt.pixels[pick], tgt.segment[pick]
+        with self.gmap.lock:
+            if self.gmap.n == 0:
+                return None
+            opt = self._semantic_optimizer()
+            out = self._render_semantic(tgt.pose)
+            sem = out.semantic.reshape(-1, 3)[pixels]  # (P,3)
+            mask_logits, class_logits = self.head(sem)
+            masks = torch.zeros(len(pixels), len(tgt.classes), device=self.device)
+            masks[torch.arange(len(pixels), device=self.device), segment] = 1.0
+            loss = matched_loss(mask_logits, class_logits, masks, tgt.classes, self.weights)
+            opt.zero_grad(set_to_none=True)
+            self.head_opt.zero_grad(set_to_none=True)
+            loss.total.backward()
+            opt.step()
+            self.head_opt.step()
+        return loss
+
+    def lift(self, window: list[tuple[Frame, np.ndarray]]) -> LiftStats:
+        """Run STL on the window's first T labelled views, then optimise semantics + head on them."""
+        start = time.perf_counter()
+        pc = self.cfg.panoptic
+        views = [(f, p) for f, p in window if f.pseudo_labels is not None][: self.cfg.stl.frames]
+        if not views:
+            return LiftStats(0.0, 0, time.perf_counter() - start, 0.0, 0, 0, 0.0, 0.0, 0.0)
+        views.sort(key=lambda v: v[0].index)  # STL associates oldest first
+        stl_s = 0.0
+        if self.stl is not None:
+            res = self.stl(views)
+            stl_s = res.seconds
+            labels = res.labels
+        else:
+            labels = [f.pseudo_labels for f, _ in views]
+        targets = [t for t in (self._target(lab, p) for lab, (_, p) in zip(labels, views)) if t is not None]
+        warm = len(self.seen) < pc.warmup_frames
+        self.seen.update(f.index for f, _ in views)
+        if not targets:
+            return LiftStats(0.0, 0, time.perf_counter() - start, stl_s, 0, 0, 0.0, 0.0, 0.0)
+        iterations = pc.warmup_iterations if warm else pc.iterations
+        sums = np.zeros(4)
+        done = 0
+        order = torch.randperm(len(targets), generator=self.gen).tolist()
+        for it in range(iterations):
+            loss = self._step(targets[order[it % len(order)]])
+            if loss is None:
+                break
+            sums += [float(loss.total), float(loss.ce), float(loss.dice), float(loss.focal)]
+            done += 1
+        mean = sums / max(done, 1)
+        return LiftStats(float(mean[0]), done, time.perf_counter() - start, stl_s, len(targets),
+                         sum(len(t.classes) for t in targets), float(mean[1]), float(mean[2]), float(mean[3]))
+
+    # -- inference ------------------------------------------------------------------------------
+    def render_panoptic(self, pose: np.ndarray) -> tuple[np.ndarray, dict[int, Segment]]:
+        """Panoptic labels of the map at c2w `pose`: ids (H,W) int32 (0 = void), {id: Segment}."""
+        pc = self.cfg.panoptic
+        h, w = self.intrinsics.height, self.intrinsics.width
+        with torch.no_grad():
+            with self.gmap.lock:
+                if self.gmap.n == 0:
+                    return np.zeros((h, w), np.int32), {}
+                out = self._render_semantic(pose)
+            mask_logits, class_logits = self.head(out.semantic.reshape(-1, 3))
+            valid = out.semantic_alpha.reshape(-1) > pc.silhouette_threshold
+            ids, segments = panoptic_inference(mask_logits, class_logits, self.class_ids, self.isthing,
+                                               pc.confidence_threshold, pc.overlap_threshold, valid)
+        return ids.reshape(h, w), segments
+
+    # -- checkpoints ----------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "head": self.head.state_dict(),
+            "head_opt": self.head_opt.state_dict(),
+            "seen": sorted(self.seen),
+            "gen": self.gen.get_state(),
+            "stl": self.stl.state_dict() if self.stl is not None else None,
+        }
+
+    def load_state_dict(self, d: dict) -> None:
+        self.head.load_state_dict(d["head"])
+        self.head_opt.load_state_dict(d["head_opt"])
+        self.seen = set(int(i) for i in d["seen"])
+        self.gen.set_state(d["gen"])
+        if self.stl is not None and d.get("stl") is not None:
+            self.stl.load_state_dict(d["stl"])
+        self._leaves = self._opt = None

@@ -1,0 +1,123 @@
+"""Panoptic head, Hungarian-matched losses and MaskFormer inference on small hand cases."""
+
+import numpy as np
+import torch
+
+from panotaichi.panoptic import LossWeights, PanopticHead, matched_loss, panoptic_inference, stuff_id
+from panotaichi.panoptic.matching import dice_cost, focal_cost
+
+
+def test_head_shapes():
+    head = PanopticHead(num_classes=7, num_regions=12, hidden=16)
+    mask_logits, class_logits = head(torch.rand(100, 3))
+    assert mask_logits.shape == (100, 12) and class_logits.shape == (12, 8)
+
+
+def _case(seed=0, p=300, n=6, g=3, k=4):
+    rng = np.random.default_rng(seed)
+    seg = rng.integers(0, g, p)
+    targets = torch.zeros(p, g)
+    targets[torch.arange(p), torch.from_numpy(seg)] = 1.0
+    classes = torch.tensor(rng.choice(k, g, replace=False))
+    return targets, classes, n, k
+
+
+def _perfect(targets, classes, n, k, regions):
+    """Predictions where region regions[j] is exactly target j and the other regions are empty."""
+    mask_logits = torch.full((targets.shape[0], n), -30.0)
+    class_logits = torch.full((n, k + 1), -30.0)
+    class_logits[:, k] = 30.0
+    for j, r in enumerate(regions):
+        mask_logits[:, r] = torch.where(targets[:, j] > 0, 30.0, -30.0)
+        class_logits[r, k] = -30.0
+        class_logits[r, classes[j]] = 30.0
+    return mask_logits, class_logits
+
+
+def test_perfect_prediction_has_near_zero_loss_and_is_matched():
+    targets, classes, n, k = _case()
+    regions = [4, 0, 2]
+    loss = matched_loss(*_perfect(targets, classes, n, k, regions), targets, classes)
+    assert float(loss.dice) < 1e-2 and float(loss.focal) < 1e-6 and float(loss.ce) < 1e-6
+    assert dict(zip(loss.targets.tolist(), loss.regions.tolist())) == {0: 4, 1: 0, 2: 2}
+    wrong = matched_loss(*_perfect(targets, classes[[1, 2, 0]], n, k, regions), targets, classes)
+    assert float(wrong.ce) > 1.0  # right masks, wrong classes: CE notices
+
+
+def test_matched_loss_is_invariant_to_region_permutation():
+    targets, classes, n, k = _case(1)
+    torch.manual_seed(0)
+    mask_logits, class_logits = torch.randn(targets.shape[0], n) * 3, torch.randn(n, k + 1)
+    perm = torch.randperm(n)
+    w = LossWeights()
+    a = matched_loss(mask_logits, class_logits, targets, classes, w)
+    b = matched_loss(mask_logits[:, perm], class_logits[perm], targets, classes, w)
+    torch.testing.assert_close(a.total, b.total)
+    assert sorted(perm[b.regions].tolist()) == sorted(a.regions.tolist())
+
+
+def test_costs_match_direct_formulas():
+    targets, classes, n, _ = _case(2, p=50, n=3, g=2)
+    logits = torch.randn(50, n)
+    p = torch.sigmoid(logits)
+    for i in range(n):
+        for j in range(2):
+            t = targets[:, j]
+            dice = 1 - (2 * (p[:, i] * t).sum() + 1) / (p[:, i].sum() + t.sum() + 1)
+            pt = p[:, i] * t + (1 - p[:, i]) * (1 - t)
+            at = 0.25 * t + 0.75 * (1 - t)
+            focal = (-at * (1 - pt) ** 2 * torch.log(pt)).mean()
+            torch.testing.assert_close(dice_cost(logits, targets)[i, j], dice)
+            torch.testing.assert_close(focal_cost(logits, targets)[i, j], focal, rtol=1e-4, atol=1e-6)
+
+
+def test_loss_trains_head_to_targets():
+    targets, classes, n, k = _case(3, p=400, n=8, g=3)
+    emb = torch.randn(3, 3)[targets.argmax(1)] + 0.05 * torch.randn(400, 3)  # one embedding per segment
+    torch.manual_seed(0)
+    head = PanopticHead(k, n, 16)
+    opt = torch.optim.Adam(head.parameters(), lr=1e-2)
+    first = None
+    for _ in range(200):
+        loss = matched_loss(*head(emb), targets, classes)
+        first = loss.total.item() if first is None else first
+        opt.zero_grad()
+        loss.total.backward()
+        opt.step()
+    assert float(loss.total) < 0.1 * first and float(loss.dice) < 0.05
+
+
+CLASS_IDS = [1, 2, 5, 6]  # wall, floor (stuff), table, chair (things)
+ISTHING = [False, False, True, True]
+
+
+def _logits_for(n, entries):
+    """class logits (n,5): region -> (class index, confidence); others no-object."""
+    cl = torch.full((n, 5), -10.0)
+    cl[:, 4] = 10.0
+    for r, (c, conf) in entries.items():
+        cl[r] = -10.0
+        cl[r, c] = np.log(conf / (1 - conf)) if conf < 1 else 10.0
+        cl[r, 4] = 0.0 if conf < 1 else -10.0
+    return cl
+
+
+def test_inference_rules():
+    n, p = 6, 100
+    ml = torch.full((p, n), -10.0)
+    ml[:40, 0] = 10.0  # region 0: table, confident
+    ml[40:60, 1] = 10.0  # region 1: wall
+    ml[60:80, 2] = 10.0  # region 2: wall too -> merges with region 1
+    ml[80:100, 3] = 10.0  # region 3: chair, low confidence -> dropped
+    ml[:50, 4] = 8.0  # region 4: chair covering mostly region 0's pixels -> dropped (overlap)
+    cl = _logits_for(n, {0: (2, 1.0), 1: (0, 1.0), 2: (0, 1.0), 3: (3, 0.3), 4: (3, 0.9)})
+    ids, segs = panoptic_inference(ml, cl, CLASS_IDS, ISTHING, 0.5, 0.8)
+    assert (ids[:40] == 1).all()  # thing id = region index + 1
+    wall = stuff_id(n, 0)
+    assert (ids[40:80] == wall).all() and segs[wall].category_id == 1  # one segment per stuff class
+    assert (ids[80:] == 0).all()  # low-confidence region dropped -> void
+    assert set(segs) == {1, wall} and segs[1].category_id == 5
+    valid = torch.ones(p, dtype=torch.bool)
+    valid[:10] = False  # nothing rendered there
+    ids, _ = panoptic_inference(ml, cl, CLASS_IDS, ISTHING, 0.5, 0.8, valid)
+    assert (ids[:10] == 0).all() and (ids[10:40] == 1).all()
