@@ -146,6 +146,13 @@ def _pose_stamped(r: CdrReader) -> Pose:
     return Pose(stamp, r.float64_array(3), r.float64_array(4))
 
 
+def header_stamp(data: bytes | memoryview) -> int:
+    """The header stamp (ns) of any message that starts with a std_msgs/Header, without decoding the rest."""
+    r = CdrReader(data)
+    sec = r.int32()
+    return sec * 1_000_000_000 + r.uint32()
+
+
 DECODERS = {
     "sensor_msgs/msg/Image": _image,
     "sensor_msgs/msg/CompressedImage": _compressed,

@@ -24,17 +24,12 @@ def _read_bytes(path: Path) -> np.ndarray:
     return data
 
 
-def decode_color(data: np.ndarray, where: Path) -> np.ndarray:
-    """Encoded bytes (JPEG/PNG/...) -> (H,W,3) uint8 RGB."""
-    bgr = cv2.imdecode(data, cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise InputError("colour image does not decode", where)
-    return np.ascontiguousarray(bgr[..., ::-1])
-
-
 def read_color(path: Path) -> np.ndarray:
     """(H,W,3) uint8 RGB from an image file."""
-    return decode_color(_read_bytes(path), path)
+    bgr = cv2.imdecode(_read_bytes(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise InputError("colour image does not decode", path)
+    return np.ascontiguousarray(bgr[..., ::-1])
 
 
 def read_depth_png(path: Path, scale: float, invalid: tuple[int, ...] = (0,)) -> np.ndarray:

@@ -22,13 +22,14 @@ import cv2
 import numpy as np
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
+from google.protobuf.message import DecodeError
 from mcap_protobuf.decoder import DecoderFactory
 
 from panotaichi.errors import InputError
 from panotaichi.geometry import make_pose, quat_to_rotmat
 from panotaichi.io import cdr
 from panotaichi.io.cdr import Calibration, CompressedImage, Pose, RawImage
-from panotaichi.io.images import check_pose, decode_color, resize_color
+from panotaichi.io.images import check_pose, resize_color
 from panotaichi.io.layouts import Entry, Source, nearest_index
 from panotaichi.types import Intrinsics
 
@@ -78,7 +79,10 @@ def _raw_array(msg: RawImage, channels: int, dtype: str, where: str) -> np.ndarr
 def decode_color_msg(msg, where: str) -> np.ndarray:
     """(H,W,3) uint8 RGB from a raw or compressed image message."""
     if isinstance(msg, CompressedImage):
-        return decode_color(np.frombuffer(msg.data, np.uint8), Path(where))
+        bgr = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise ValueError(f"{where}: compressed colour ({msg.format}) does not decode")
+        return np.ascontiguousarray(bgr[..., ::-1])
     enc = msg.encoding
     if enc in ("rgb8", "bgr8", "8UC3"):
         rgb = _raw_array(msg, 3, "u1", where)
@@ -163,23 +167,48 @@ class McapSource(Source):
         return self._pb[schema.id]
 
     def _scan(self):
+        """Topics of the supported types with every message's (header time, log time), and all poses.
+
+        Image messages are decoded in full only for the first of each topic (to tell colour from
+        depth); the others only for their time, so that one corrupt message fails its own frame
+        (skippable) and not the whole file.
+        """
         wanted = IMAGE_TYPES + CALIB_TYPES + POSE_TYPES
         topics: dict[str, _Topic] = {}
-        poses: list[tuple[float, np.ndarray]] = []
+        poses: list[tuple[float, tuple[str, Pose | Exception]]] = []
         for schema, channel, message in self._reader.iter_messages(log_time_order=True):
             name = schema.name if schema is not None else ""
             if name not in wanted or channel.message_encoding not in ("cdr", "protobuf"):
                 continue
-            msg = self._decode(schema, channel, message)
             t = channel.topic
             if t not in topics:
-                topics[t] = _Topic(name, first=msg)
-            if isinstance(msg, Pose):
-                poses.append((msg.stamp_ns * 1e-9 or message.log_time * 1e-9, (t, msg)))
-            elif not isinstance(msg, Calibration):
-                stamp = msg.stamp_ns if msg.stamp_ns else message.log_time
+                try:
+                    topics[t] = _Topic(name, first=self._decode(schema, channel, message))
+                except Exception as e:  # cdr.CdrError, protobuf's DecodeError, ...
+                    raise InputError(f"first message on {t} ({name}) does not decode: {e}", self.path) from None
+            if name in CALIB_TYPES:
+                continue
+            stamp = self._stamp(schema, channel, message)
+            if name in POSE_TYPES:
+                try:
+                    pose = self._decode(schema, channel, message)
+                except Exception as e:  # reported by the frame that needs this pose
+                    pose = e
+                poses.append((stamp * 1e-9, (t, pose)))
+            else:
                 topics[t].times.append((stamp * 1e-9, message.log_time))
         return topics, poses
+
+    def _stamp(self, schema, channel, message) -> int:
+        """Header time in ns; the log time when the header is unset or does not decode."""
+        try:
+            if channel.message_encoding == "cdr":
+                stamp = cdr.header_stamp(message.data)
+            else:
+                stamp = _stamp_ns(self._protobuf(schema)(message.data).timestamp)
+        except Exception:  # the frame's own load reports what is wrong with it
+            stamp = 0
+        return stamp if stamp > 0 else message.log_time
 
     def _setup(self, topics: dict[str, _Topic], poses) -> None:
         path = self.path
@@ -237,7 +266,7 @@ class McapSource(Source):
             color = decode_color_msg(cmsg, f"{self.color_topic} at {e.timestamp:.6f}")
             depth = decode_depth_msg(self._fetch(self.depth_topic, e.depth),
                                      f"{self.depth_topic} at {e.timestamp:.6f}")
-        except (McapError, cdr.CdrError, ValueError, struct.error) as err:
+        except (McapError, DecodeError, cdr.CdrError, ValueError, struct.error) as err:
             raise InputError(f"{e.name}: {err}", self.path) from None
         if depth.shape != (self.intrinsics.height, self.intrinsics.width):
             raise InputError(f"{e.name}: depth is {depth.shape[1]}x{depth.shape[0]}, the camera "
@@ -245,6 +274,8 @@ class McapSource(Source):
         # A colour camera larger than the depth (as on ScanNet) is resized to the depth's size.
         color = resize_color(color, depth.shape[1], depth.shape[0])
         pose = None
+        if isinstance(e.pose, Exception):
+            raise InputError(f"{e.name}: pose message on {self.pose_topic} does not decode: {e.pose}", self.path)
         if e.pose is not None:
             T = make_pose(quat_to_rotmat(e.pose.orientation), e.pose.position) \
                 if np.all(np.isfinite(e.pose.orientation)) else np.full((4, 4), np.nan)
