@@ -309,3 +309,25 @@ def test_scene_iteration_stopped_early_ends_thread(tmp_path):
     it.close()
     scene.close()
     assert not any(t.name == "panotaichi-prefetch" for t in threading.enumerate())
+
+
+def test_streaming_memory_stays_flat(tmp_path):
+    """Peak memory while streaming 40 frames is a few frames' worth, not the sequence's."""
+    import tracemalloc
+
+    Kb = Intrinsics(60.0, 60.0, 31.5, 23.5, 64, 48)
+    root = write_7scenes(tmp_path / "s", make_frames(40, Kb))
+    np.savetxt(root / "camera-intrinsics.txt", Kb.K)
+    scene = open_scene(root, ReaderConfig(prefetch=2))
+    frame_bytes = 64 * 48 * (3 + 4)
+    tracemalloc.start()
+    try:
+        n = 0
+        for f in scene:
+            n += 1
+            time.sleep(0.001)  # a consumer slower than the decoder lets the queue fill up
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert n == 40
+    assert peak < 12 * frame_bytes + 200_000  # queue (2) + in flight + decode temporaries + bookkeeping

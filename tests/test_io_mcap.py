@@ -68,6 +68,8 @@ def test_foxglove_mcap_roundtrip(tmp_path, compressed):
     assert detect_layout(path) == "mcap" and detect_layout(tmp_path) == "mcap"
     scene = open_scene(path, ReaderConfig())
     assert scene.layout == "mcap" and len(scene) == 5 and scene.has_poses and scene.intrinsics == K
+    assert scene.details == {"colour topic": "/camera/color", "depth topic": "/camera/depth",
+                             "camera topic": "/camera/calibration", "pose topic": "/camera/pose"}
     got = list(scene)
     for i, (f, (c, d, T)) in enumerate(zip(got, frames)):
         assert np.array_equal(f.color, c)

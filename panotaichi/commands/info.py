@@ -37,6 +37,7 @@ def describe(scene) -> dict:
         "pseudo_labels": scene.has_pseudo_labels,
         "gt_labels": scene.has_gt_labels,
         "categories": None if scene.categories is None else len(scene.categories),
+        "details": scene.details,
     }
 
 
@@ -66,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
         ("gt labels", _yes(d["gt_labels"])),
         ("categories", "none" if d["categories"] is None else str(d["categories"])),
     ]
+    rows += list(d["details"].items())
     for k, v in rows:
         print(f"{k:<14}{v}")
     return 0

@@ -43,6 +43,7 @@ class Source:
     intrinsics: Intrinsics
     entries: list[Entry]
     has_poses: bool
+    details: dict[str, str] = {}  # layout-specific facts `info` shows (topics, where the camera came from)
 
     def load(self, e: Entry) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """-> colour (H,W,3) uint8 RGB, depth (H,W) float32 m, pose (4,4) c2w or None, at native size."""
@@ -112,7 +113,8 @@ class ReplicaSource(Source):
         colors = _numbered(results, "frame*.jpg")
         if not colors:
             raise InputError("not a Replica scene: no results/frame%06d.jpg", root)
-        K, self.depth_scale = self._camera(root, colors[0])
+        K, self.depth_scale, cam_from = self._camera(root, colors[0])
+        self.details = {"camera": cam_from + (", cx/cy - 0.5 (replica_center_fix)" if center_fix else "")}
         if center_fix:
             K = Intrinsics(K.fx, K.fy, K.cx - 0.5, K.cy - 0.5, K.width, K.height)
         self.intrinsics = K
@@ -129,7 +131,7 @@ class ReplicaSource(Source):
                                       None if poses is None else (fid, poses[fid])))
 
     @staticmethod
-    def _camera(root: Path, first: Path) -> tuple[Intrinsics, float]:
+    def _camera(root: Path, first: Path) -> tuple[Intrinsics, float, str]:
         for folder in (root, root.parent):
             path = folder / "cam_params.json"
             if path.is_file():
@@ -144,13 +146,13 @@ class ReplicaSource(Source):
                 w, h = _image_size(first)
                 if (w, h) != (K.width, K.height):
                     raise InputError(f"camera is {K.width}x{K.height} but {first.name} is {w}x{h}", path)
-                return K, scale
+                return K, scale, str(path)
         w, h = _image_size(first)
         K = REPLICA_DEFAULT
         if (w, h) != (K.width, K.height):
             raise InputError(f"no cam_params.json here or in the parent folder, and the images are {w}x{h}, "
                              f"not the Replica default {K.width}x{K.height}", root)
-        return K, REPLICA_DEPTH_SCALE
+        return K, REPLICA_DEPTH_SCALE, "Replica default"
 
     @staticmethod
     def _read_traj(path: Path, n_frames: int) -> np.ndarray:
@@ -235,7 +237,8 @@ class TumSource(Source):
             raise InputError("no frames listed", root / "rgb.txt")
         if not dep:
             raise InputError("no frames listed", root / "depth.txt")
-        self.intrinsics = self._camera(root, root / rgb[0][1])
+        self.intrinsics, cam_from = self._camera(root, root / rgb[0][1])
+        self.details = {"camera": cam_from}
         gt_path = root / "groundtruth.txt"
         gt_t, gt_line, gt_vals = self._read_groundtruth(gt_path) if gt_path.is_file() else ([], [], [])
         self.has_poses = bool(gt_t)
@@ -258,17 +261,17 @@ class TumSource(Source):
                              f"within {TUM_MAX_DT} s", root)
 
     @staticmethod
-    def _camera(root: Path, first: Path) -> Intrinsics:
+    def _camera(root: Path, first: Path) -> tuple[Intrinsics, str]:
         w, h = _image_size(first)
         path = root / "intrinsics.txt"
         if path.is_file():
             vals = _read_matrix(path, 1, 4)[0]
-            return Intrinsics(*map(float, vals), w, h)
+            return Intrinsics(*map(float, vals), w, h), str(path)
         m = re.search(r"(?:freiburg|fr)([123])", root.resolve().name.lower())
         if m is None:
             raise InputError("cannot tell the camera: no intrinsics.txt ('fx fy cx cy') and the folder name "
                              "has no Freiburg id (freiburg1/fr1, fr2, fr3)", root)
-        return Intrinsics(*TUM_CAMERAS[m.group(1)], w, h)
+        return Intrinsics(*TUM_CAMERAS[m.group(1)], w, h), f"Freiburg {m.group(1)} (from the folder name)"
 
     @staticmethod
     def _read_groundtruth(path: Path):
@@ -323,6 +326,7 @@ class SevenScenesSource(Source):
         K = _read_matrix(path, 3, 3) if path.is_file() else None
         fx, fy, cx, cy = SEVEN_SCENES_DEFAULT if K is None else (K[0, 0], K[1, 1], K[0, 2], K[1, 2])
         self.intrinsics = Intrinsics(float(fx), float(fy), float(cx), float(cy), w, h)
+        self.details = {"camera": str(path) if K is not None else "7-Scenes default"}
         self.entries = []
         for p in colors:
             stem = p.name.split(".")[0]  # frame-000012
@@ -365,6 +369,7 @@ class ScanNetSource(Source):
         first_depth = root / "depth" / f"{colors[0].stem}.png"
         d0 = read_depth_png(first_depth, 1000.0)
         self.intrinsics = _intrinsics_from_K(K, d0.shape[1], d0.shape[0])
+        self.details = {"camera": str(kpath), "colour": "resized to the depth size"}
         self.entries = [Entry(_frame_number(p.stem), float(_frame_number(p.stem)), p.stem, p,
                               root / "depth" / f"{p.stem}.png", root / "pose" / f"{p.stem}.txt") for p in colors]
         self.has_poses = (root / "pose").is_dir()

@@ -230,6 +230,7 @@ class McapSource(Source):
             raise InputError(f"no CameraInfo / CameraCalibration of the depth size {w}x{h} (found: {sizes})", path)
         K = match[0].K
         self.intrinsics = Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), w, h)
+        calib_topic = next(t for t, v in topics.items() if v.first is match[0])
         self.has_poses = bool(poses)
         self.pose_topic = poses[0][1][0] if poses else None
         pose_list = sorted(((t, m) for t, (topic, m) in poses if topic == self.pose_topic), key=lambda x: x[0])
@@ -249,6 +250,8 @@ class McapSource(Source):
                 pose = pose_list[k][1]
             n = len(self.entries)
             self.entries.append(Entry(n, t, f"frame{n:06d}", log_time, depth_times[j][1], pose))
+        self.details = {"colour topic": self.color_topic, "depth topic": self.depth_topic,
+                        "camera topic": calib_topic, "pose topic": self.pose_topic or "none"}
         if not self.entries:
             raise InputError(f"no {self.color_topic} frame has a {self.depth_topic} frame"
                              f"{' and a pose' if pose_list else ''} within {MCAP_MAX_DT} s", path)

@@ -63,6 +63,7 @@ class Scene:
         self.entries: list[Entry] = entries[:cfg.max_frames] if cfg.max_frames else entries
         self.native_frames = n_all
         self.native_intrinsics = source.intrinsics
+        self.details = dict(source.details)
         w, h = output_size(source.intrinsics, cfg)
         self.intrinsics = source.intrinsics.resized(w, h) if (w, h) != (source.intrinsics.width,
                                                                         source.intrinsics.height) else source.intrinsics
