@@ -59,7 +59,8 @@ class Raycaster:
         """c2w (4,4) camera-to-world, OpenCV axes."""
         H, W = self.intr.height, self.intr.width
         R, t = c2w[:3, :3], c2w[:3, 3]
-        dirs = self._dirs @ R.T  # world directions; length = 1 / cos(angle to the axis)
+        # world directions, length 1 / cos(angle to the axis); einsum, as BLAS threads contend on busy CPUs
+        dirs = np.einsum("nc,rc->nr", self._dirs, R)
         rays = np.empty((dirs.shape[0], 6), dtype=np.float32)
         rays[:, :3] = t
         rays[:, 3:] = dirs
