@@ -51,3 +51,13 @@ def test_info_bad_option(tmp_path, capsys):
     root = write_replica(tmp_path / "rep", make_frames(2))
     assert main(["info", str(root), "--size", "big"]) == 2
     assert "--size 'big': expected WxH" in capsys.readouterr().err
+
+
+def test_info_on_a_bad_frame(tmp_path, capsys):
+    root = write_replica(tmp_path / "rep", make_frames(3))
+    (root / "results" / "depth000000.png").write_bytes(b"junk")
+    assert main(["info", str(root)]) == 2
+    assert capsys.readouterr().err == f"panotaichi info: error: {root / 'results' / 'depth000000.png'}: " \
+                                      "depth image does not decode\n"
+    assert main(["info", str(root), "--skip-bad-frames", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["depth_range_m"] is not None

@@ -80,9 +80,13 @@ def open_scene(path: str | Path, cfg: ReaderConfig | None = None) -> Scene:
         raise InputError("scene not found", p)
     layout = detect_layout(p) if cfg.format in ("auto", "") else cfg.format
     src = _source(p, layout, cfg)
-    if not src.entries:
-        raise InputError(f"{layout} scene has no frames", p)
-    return Scene(src, cfg)
+    try:
+        if not src.entries:
+            raise InputError(f"{layout} scene has no frames", p)
+        return Scene(src, cfg)
+    except BaseException:
+        src.close()
+        raise
 
 
 __all__ = ["LAYOUTS", "Scene", "detect_layout", "open_scene"]

@@ -88,13 +88,6 @@ class Scene:
     def __len__(self) -> int:
         return len(self.entries)
 
-    def index_of(self, name: str) -> int:
-        """Position of the frame named `name` (e.g. "frame000012") in the sliced sequence."""
-        for i, e in enumerate(self.entries):
-            if e.name == name:
-                return i
-        raise KeyError(name)
-
     # ---------------------------------------------------------------- decoding one frame
 
     def _load_labels(self, folder: PanopticFolder | None, stems: set[str], e: Entry,
@@ -146,11 +139,17 @@ class Scene:
             self._open.discard(pf)
 
     def depth_range(self, samples: int = 5) -> tuple[float, float] | None:
-        """(min, max) valid depth in metres over `samples` frames spread over the sequence; None if all invalid."""
+        """(min, max) valid depth in metres over `samples` frames spread over the sequence; None if all
+        invalid. Under skip_bad_frames a bad sampled frame is passed over."""
         picks = np.unique(np.linspace(0, len(self) - 1, min(samples, len(self))).round().astype(int))
         lo, hi = np.inf, -np.inf
         for i in picks:
-            d = self.frame(int(i)).depth
+            try:
+                d = self.frame(int(i)).depth
+            except InputError:
+                if not self.cfg.skip_bad_frames:
+                    raise
+                continue
             valid = d[d > 0]
             if valid.size:
                 lo, hi = min(lo, float(valid.min())), max(hi, float(valid.max()))
