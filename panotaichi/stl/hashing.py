@@ -42,11 +42,15 @@ def _insert(keys: ti.types.ndarray(dtype=ti.i64, ndim=1), table: ti.types.ndarra
             s = _home(k, mask)
             steps = ti.i64(0)
             while steps <= mask:
-                old = ti.atomic_min(table[s], k)
-                if old == k or old == ti.i64(EMPTY):
+                seen = table[s]  # a plain read first: most points find their voxel already there
+                if seen == k:
                     break
-                if old > k:
-                    k = old
+                if seen > k:  # slots only decrease, so seen < k needs no atomic: it stays < k
+                    old = ti.atomic_min(table[s], k)
+                    if old == k or old == ti.i64(EMPTY):
+                        break
+                    if old > k:
+                        k = old
                 s = (s + 1) & mask
                 steps += 1
             if steps > mask:
