@@ -29,7 +29,7 @@ def read_color(path: Path) -> np.ndarray:
     bgr = cv2.imdecode(_read_bytes(path), cv2.IMREAD_COLOR)
     if bgr is None:
         raise InputError("colour image does not decode", path)
-    return np.ascontiguousarray(bgr[..., ::-1])
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def read_depth_png(path: Path, scale: float, invalid: tuple[int, ...] = (0,)) -> np.ndarray:
@@ -41,9 +41,9 @@ def read_depth_png(path: Path, scale: float, invalid: tuple[int, ...] = (0,)) ->
         chans = 1 if raw.ndim == 2 else raw.shape[2]
         raise InputError(f"depth must be a single-channel 16-bit PNG, got {chans} channel(s) of {raw.dtype}",
                          path)
-    bad = np.isin(raw, np.array(invalid, dtype=np.uint16))
     depth = raw.astype(np.float32) / np.float32(scale)
-    depth[bad] = 0.0
+    for v in invalid:  # one comparison per value: cheaper than np.isin on a whole frame
+        depth[raw == v] = 0.0
     return depth
 
 
