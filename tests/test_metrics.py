@@ -359,6 +359,25 @@ def test_id_consistency_consistent_and_relabelled():
     assert rc["pairs"] == 5 and rc["share"] == pytest.approx(1.0)
     assert 0.4 < rr["share"] < 0.8
 
+    # An occluder 1 m from the camera over columns 0-9, labelled with an id that changes every
+    # frame: the wall behind it is not co-visible, so it cannot count as a disagreement. Frame 4
+    # is missing: its two pairs drop, the others stay.
+    acc_o = M.IdConsistencyAccumulator(K, gap=3)
+    for k, (ids, d, T) in enumerate(zip(consistent, depths, poses)):
+        if k == 4:
+            continue
+        ids, d = ids.copy(), d.copy()
+        ids[:, :10], d[:, :10] = 1 + 2 * (k % 3), 1.0
+        acc_o.update(ids, d, T, index=k)
+    ro = acc_o.result()
+    assert ro["pairs"] == 3 and ro["share"] == pytest.approx(1.0)
+    acc_n = M.IdConsistencyAccumulator(K, gap=3, rel_tol=1.0)  # depth test off: occluded pixels count
+    for k, (ids, d, T) in enumerate(zip(consistent, depths, poses)):
+        ids, d = ids.copy(), d.copy()
+        ids[:, :10], d[:, :10] = 1 + 2 * (k % 3), 1.0
+        acc_n.update(ids, d, T)
+    assert acc_n.result()["share"] < 0.97
+
 
 def test_id_agreement_is_permutation_invariant():
     a = np.array([1, 1, 2, 2, 3, 0])

@@ -475,13 +475,16 @@ def covisible_correspondences(depth_a: np.ndarray, pose_a: np.ndarray, depth_b: 
     K = np.asarray(K, np.float64)
     rows, cols = np.nonzero(depth_a > 0)
     z = depth_a[rows, cols].astype(np.float64)
-    pts = np.stack([(cols - K[0, 2]) / K[0, 0] * z, (rows - K[1, 2]) / K[1, 1] * z, z], 1)
+    x = (cols - K[0, 2]) * (z / K[0, 0])
+    y = (rows - K[1, 2]) * (z / K[1, 1])
     rel = np.linalg.inv(np.asarray(pose_b, np.float64)) @ np.asarray(pose_a, np.float64)  # a -> b
-    q = pts @ rel[:3, :3].T + rel[:3, 3]
-    front = q[:, 2] > 1e-6
-    zq = np.where(front, q[:, 2], 1.0)
-    u = np.rint(K[0, 0] * q[:, 0] / zq + K[0, 2]).astype(np.int64)
-    v = np.rint(K[1, 1] * q[:, 1] / zq + K[1, 2]).astype(np.int64)
+    # Component-wise rather than an (N,3) @ (3,3) matmul: BLAS threads cost more than they
+    # save on such thin products.
+    qx, qy, qz = (rel[i, 0] * x + rel[i, 1] * y + rel[i, 2] * z + rel[i, 3] for i in range(3))
+    front = qz > 1e-6
+    zq = np.where(front, qz, 1.0)
+    u = np.rint(K[0, 0] * qx / zq + K[0, 2]).astype(np.int64)
+    v = np.rint(K[1, 1] * qy / zq + K[1, 2]).astype(np.int64)
     inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
     u, v, zq = u[inside], v[inside], zq[inside]
     zb = depth_b[v, u].astype(np.float64)
@@ -500,10 +503,11 @@ def id_agreement(ids_a: np.ndarray, ids_b: np.ndarray) -> tuple[int, int]:
     a, b = ids_a[keep], ids_b[keep]
     if len(a) == 0:
         return 0, 0
-    ua, ia = np.unique(a, return_inverse=True)
-    ub, ib = np.unique(b, return_inverse=True)
+    pa, pb, counts = _pair_counts(a, b)
+    ua, ia = np.unique(pa, return_inverse=True)
+    ub, ib = np.unique(pb, return_inverse=True)
     table = np.zeros((len(ua), len(ub)), np.int64)
-    np.add.at(table, (ia, ib), 1)
+    table[ia, ib] = counts
     r, c = linear_sum_assignment(table, maximize=True)
     return int(table[r, c].sum()), int(len(a))
 
