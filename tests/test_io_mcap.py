@@ -48,7 +48,10 @@ def write_foxglove(path, frames, compressed=False):
             img.timestamp.FromNanoseconds(ns)
             w.write_message("/camera/color", img, log_time=ns, publish_time=ns)
             mm = np.round(depth * 1000).astype("<u2")
-            d = RawImage(width=K.width, height=K.height, encoding="16UC1", step=2 * K.width, data=mm.tobytes())
+            if compressed:  # a 16-bit PNG on a depth topic
+                d = CompressedImage(format="png", data=cv2.imencode(".png", mm)[1].tobytes())
+            else:
+                d = RawImage(width=K.width, height=K.height, encoding="16UC1", step=2 * K.width, data=mm.tobytes())
             d.timestamp.FromNanoseconds(ns + 2_000_000)  # depth 2 ms after colour
             w.write_message("/camera/depth", d, log_time=ns + 2_000_000, publish_time=ns + 2_000_000)
             q = rotmat_to_quat(T[:3, :3])
@@ -174,8 +177,9 @@ def write_ros2(path, frames, depth_kind="32FC1", corrupt_frame=None):
         w = McapWriter(f)
         w.start(profile="ros2")
         ch = {}
+        depth_schema = "sensor_msgs/msg/CompressedImage" if depth_kind == "compressedDepth" else "sensor_msgs/msg/Image"
         for topic, schema in [("/cam/color/compressed", "sensor_msgs/msg/CompressedImage"),
-                              ("/cam/depth", "sensor_msgs/msg/Image"),
+                              ("/cam/depth", depth_schema),
                               ("/cam/camera_info", "sensor_msgs/msg/CameraInfo"),
                               ("/gt/pose", "geometry_msgs/msg/PoseStamped")]:
             sid = w.register_schema(name=schema, encoding="ros2msg", data=b"# definition not needed to decode")
@@ -191,6 +195,10 @@ def write_ros2(path, frames, depth_kind="32FC1", corrupt_frame=None):
             add("/cam/color/compressed", ns, ros_compressed(ns, "jpeg", jpg.tobytes()))
             if depth_kind == "32FC1":
                 dmsg = ros_image(ns, depth.astype("<f4"), "32FC1")
+            elif depth_kind == "compressedDepth":
+                # compressed_depth_image_transport: 12-byte config header, then a 16-bit PNG of mm
+                png = cv2.imencode(".png", np.round(depth * 1000).astype(np.uint16))[1].tobytes()
+                dmsg = ros_compressed(ns, "16UC1; compressedDepth png", struct.pack("<iff", 0, 0, 0) + png)
             else:
                 dmsg = ros_image(ns, np.round(depth * 1000).astype("<u2"), "16UC1")
             if i == corrupt_frame:
@@ -201,7 +209,7 @@ def write_ros2(path, frames, depth_kind="32FC1", corrupt_frame=None):
     return path
 
 
-@pytest.mark.parametrize("depth_kind", ["32FC1", "16UC1"])
+@pytest.mark.parametrize("depth_kind", ["32FC1", "16UC1", "compressedDepth"])
 def test_ros2_mcap_roundtrip(tmp_path, depth_kind):
     frames = make_frames(4)
     scene = open_scene(write_ros2(tmp_path / "ros.mcap", frames, depth_kind))
