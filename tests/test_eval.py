@@ -103,7 +103,7 @@ def test_pseudo_labels_score_below_ground_truth(scene_dir):
     assert gt["pq"] == pytest.approx(100) and gt["pq_scene"] == pytest.approx(100)
     # per-frame ids with 5% pixel noise: per-frame PQ stays high, scene-level things collapse
     assert 60 < pred["pq"] < 100 and pred["miou"] < 100
-    assert pred["pq_th"] > 60 and pred["pq_scene"] < 60
+    assert pred["pq_th"] > 60 and pred["pq_scene_th"] == pytest.approx(0.0) and pred["pq_scene"] < 60
     assert pred["id_consistency"] < gt["id_consistency"]
     assert set(pred) >= {"miou", "pq", "sq", "rq", "pq_scene", "frames"}
     assert pred["frames"] == N

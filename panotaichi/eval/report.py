@@ -5,7 +5,8 @@ What is scored, when both sides exist:
 - `RUN/trajectory.txt` (TUM) against the scene's ground-truth poses, associated by timestamp:
   `ate_rmse_cm` (after the SE(3) Umeyama alignment), `ate_rmse_unaligned_cm`, `ate_pairs`.
 - `RUN/panoptic/` (COCO panoptic) against the scene's `panoptic_gt/`: `miou`, `pq`, `sq`, `rq`
-  (and `pq_th`/`pq_st` ... for things and stuff), `pq_scene` (and `sq_scene`, `rq_scene`); and,
+  (and `pq_th`/`pq_st` ... for things and stuff), `pq_scene` (and `sq_scene`, `rq_scene`,
+  `pq_scene_th`, `pq_scene_st`: stuff is one segment per class, as in Panoptic Lifting); and,
   where the scene has depth and ground-truth poses, `id_consistency` (frames `id_gap` apart;
   this one needs no label ground truth).
 - `RUN/renders/`, the render convention below: `psnr`, `ssim` (over the whole image) and
@@ -123,6 +124,8 @@ class _LabelScores:
                 out[k] = r[k]
             s = self.pq_scene.result()
             out["pq_scene"], out["sq_scene"], out["rq_scene"] = s["pq"], s["sq"], s["rq"]
+            # things carry the cross-view test: stuff is one segment per class at scene level too
+            out["pq_scene_th"], out["pq_scene_st"] = s["pq_th"], s["pq_st"]
             out["label_frames"] = self.pq.frames
         if self.ids is not None:
             r = self.ids.result()
@@ -256,6 +259,7 @@ def format_table(scores: dict) -> str:
         ("miou", "mIoU", "%"), ("pq", "PQ", "%"), ("sq", "SQ", "%"), ("rq", "RQ", "%"),
         ("pq_th", "PQ things", "%"), ("pq_st", "PQ stuff", "%"),
         ("pq_scene", "PQ scene-level", "%"), ("sq_scene", "SQ scene-level", "%"), ("rq_scene", "RQ scene-level", "%"),
+        ("pq_scene_th", "PQ scene-level things", "%"), ("pq_scene_st", "PQ scene-level stuff", "%"),
         ("id_consistency", "id consistency", "%"), ("id_consistency_pairs", "id consistency pairs", ""),
         ("id_gap", "id consistency gap", "frames"), ("label_frames", "frames with labels", ""),
         ("frames", "frames scored", ""),
