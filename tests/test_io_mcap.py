@@ -177,7 +177,7 @@ def write_ros2(path, frames, depth_kind="32FC1", corrupt_frame=None):
         w = McapWriter(f)
         w.start(profile="ros2")
         ch = {}
-        depth_schema = "sensor_msgs/msg/CompressedImage" if depth_kind == "compressedDepth" else "sensor_msgs/msg/Image"
+        depth_schema = "sensor_msgs/msg/CompressedImage" if depth_kind.startswith("compressed") else "sensor_msgs/msg/Image"
         for topic, schema in [("/cam/color/compressed", "sensor_msgs/msg/CompressedImage"),
                               ("/cam/depth", depth_schema),
                               ("/cam/camera_info", "sensor_msgs/msg/CameraInfo"),
@@ -199,6 +199,11 @@ def write_ros2(path, frames, depth_kind="32FC1", corrupt_frame=None):
                 # compressed_depth_image_transport: 12-byte config header, then a 16-bit PNG of mm
                 png = cv2.imencode(".png", np.round(depth * 1000).astype(np.uint16))[1].tobytes()
                 dmsg = ros_compressed(ns, "16UC1; compressedDepth png", struct.pack("<iff", 0, 0, 0) + png)
+            elif depth_kind == "compressedDepth32":
+                # 32FC1: the PNG holds quantised inverse depth q = a / depth + b
+                a, b = 30000.0, 5.0
+                png = cv2.imencode(".png", np.round(a / depth + b).astype(np.uint16))[1].tobytes()
+                dmsg = ros_compressed(ns, "32FC1; compressedDepth png", struct.pack("<iff", 0, a, b) + png)
             else:
                 dmsg = ros_image(ns, np.round(depth * 1000).astype("<u2"), "16UC1")
             if i == corrupt_frame:
@@ -209,8 +214,9 @@ def write_ros2(path, frames, depth_kind="32FC1", corrupt_frame=None):
     return path
 
 
-@pytest.mark.parametrize("depth_kind", ["32FC1", "16UC1", "compressedDepth"])
-def test_ros2_mcap_roundtrip(tmp_path, depth_kind):
+@pytest.mark.parametrize("depth_kind,depth_tol", [("32FC1", 1e-6), ("16UC1", 6e-4), ("compressedDepth", 6e-4),
+                                                   ("compressedDepth32", 2e-4)])
+def test_ros2_mcap_roundtrip(tmp_path, depth_kind, depth_tol):
     frames = make_frames(4)
     scene = open_scene(write_ros2(tmp_path / "ros.mcap", frames, depth_kind))
     assert len(scene) == 4 and scene.intrinsics == K and scene.has_poses
@@ -218,7 +224,7 @@ def test_ros2_mcap_roundtrip(tmp_path, depth_kind):
     for f, (c, d, T) in zip(got, frames):
         ok, jpg = cv2.imencode(".jpg", c[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 100])
         assert np.array_equal(f.color, cv2.imdecode(jpg, cv2.IMREAD_COLOR)[..., ::-1])  # the same JPEG, decoded
-        assert np.allclose(f.depth, d, atol=1e-6 if depth_kind == "32FC1" else 6e-4)
+        assert np.allclose(f.depth, d, atol=depth_tol)  # each encoding's quantisation
         assert np.allclose(f.pose_gt, T, atol=1e-9)
     assert reprojection_error(got[0], got[-1]) < 0.005
 

@@ -53,6 +53,7 @@ def _from_protobuf(name: str, m):
         return CompressedImage(_stamp_ns(m.timestamp), m.format, m.data)
     if name == "foxglove.CameraCalibration":
         return Calibration(m.width, m.height, np.array(m.K, dtype=np.float64).reshape(3, 3))
+    assert name == "foxglove.PoseInFrame", name  # the scan passes only the types above
     p, q = m.pose.position, m.pose.orientation
     return Pose(_stamp_ns(m.timestamp), np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w]))
 
@@ -148,10 +149,14 @@ class McapSource(Source):
         except (McapError, EOFError, struct.error, cdr.CdrError, ValueError) as e:
             self._file.close()
             raise InputError(f"not a readable MCAP ({type(e).__name__}: {e})", path) from None
-        except InputError:
+        except BaseException:
             self._file.close()
             raise
-        self._setup(topics, poses)
+        try:
+            self._setup(topics, poses)
+        except BaseException:
+            self._file.close()
+            raise
 
     def _decode(self, schema, channel, message):
         name = schema.name if schema is not None else ""
