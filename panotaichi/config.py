@@ -121,6 +121,8 @@ class PipelineConfig:
     sequential: bool = False
     queue_size: int = 2
     checkpoint_every: int = 25  # frames
+    fail_at: str = ""  # "STAGE:FRAME" raises in that stage at that frame (tests crash safety)
+    overlap: bool = True  # track frame t+1 while frame t is mapped (against the map before t)
 
 
 @dataclass(frozen=True)
@@ -130,6 +132,7 @@ class RecordConfig:
     spawn: bool = False
     connect: str = ""  # address of a running viewer; empty = none
     mcap: str = ""  # also write an MCAP here
+    jpeg_quality: int = 90  # colour images in the .rrd as JPEG; 0 = raw
 
 
 @dataclass(frozen=True)

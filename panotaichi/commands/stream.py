@@ -1,0 +1,141 @@
+"""`panotaichi stream DATASET_DIR`: online SLAM over a scene, streamed to Rerun, into a run folder."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import traceback
+from pathlib import Path
+
+from panotaichi.commands._common import add_backend_options, add_config_options, add_reader_options, config_from_args
+from panotaichi.config import Config, apply_overrides
+from panotaichi.errors import UserError
+
+DESCRIPTION = """\
+Run panoptic RGB-D Gaussian SLAM over a scene (any layout `panotaichi info` knows, or an MCAP
+bag) and write the run folder:
+
+  RUN/recording.rrd   every frame's input, renders, segmentation, camera pose, metrics
+                      (open it with `rerun RUN/recording.rrd`)
+  RUN/trajectory.txt  estimated camera-to-world poses (TUM format), kept up to date
+  RUN/map.ply         the Gaussian map (3D Gaussian Splatting PLY layout)
+  RUN/renders/        the final map rendered at the evaluated frames (colour + depth PNG)
+  RUN/panoptic/       the final map's panoptic labels at the same frames (COCO panoptic)
+  RUN/metrics.json    seconds per stage and frame, frames/s, Gaussians (+ scores with --eval)
+  RUN/config.toml     the full configuration, reusable with --config
+  RUN/checkpoint.pt   map + lifter state for --resume
+
+Tracking, mapping, panoptic lifting and recording run as threads joined by bounded queues
+(tracking of frame t+1 overlaps mapping of frame t). A failing stage or Ctrl-C stops every
+stage; the trajectory so far, a checkpoint and a complete .rrd are written before exiting
+(exit code 130 for Ctrl-C). Scenes without pseudo-labels (panoptic_pred/) run geometry only.
+
+Configuration: defaults < the dataset preset (the detected layout) < --config FILE < --set and
+the options below."""
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("stream", help="run SLAM on a scene, streaming to Rerun, into a run folder",
+                              description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("dataset", metavar="DATASET_DIR", help="scene folder (or .mcap file) to run on")
+    p.add_argument("--out", metavar="RUN", default=None,
+                   help="run folder to write (default: recordings/<scene>-<YYYYmmdd-HHMMSS>)")
+    p.add_argument("--resume", metavar="RUN", default=None,
+                   help="continue the run in RUN from its last checkpoint (its config.toml is the base config; "
+                        "the trajectory continues)")
+    p.add_argument("--gt-poses", action="store_true",
+                   help="map at the dataset's ground-truth poses instead of tracking (tracking.use_gt_poses)")
+    p.add_argument("--no-panoptic", action="store_true",
+                   help="geometry only: no panoptic lifting even when the scene has pseudo-labels")
+    p.add_argument("--sequential", action="store_true",
+                   help="run the same stages one after another in one thread (debugging, determinism)")
+    viewer = p.add_mutually_exclusive_group()
+    viewer.add_argument("--spawn", action="store_true", help="also open a live Rerun viewer")
+    viewer.add_argument("--connect", nargs="?", const="127.0.0.1:9876", default=None, metavar="ADDR",
+                        help="also stream to a running Rerun viewer at ADDR (host:port or a rerun+http:// URL; "
+                             "default 127.0.0.1:9876)")
+    p.add_argument("--mcap", metavar="FILE", default=None,
+                   help="also write an MCAP with Foxglove schemas (images, calibration, poses, transforms)")
+    p.add_argument("--eval", action="store_true",
+                   help="score the run against the scene's ground truth at the end (merged into metrics.json)")
+    p.add_argument("--eval-every", type=int, default=None, metavar="N",
+                   help="render panoptic/ and renders/ (and score) every N-th frame only (default: every frame)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_backend_options(p)
+    add_reader_options(p)
+    add_config_options(p)
+    p.set_defaults(func=run)
+
+
+def build_config(args: argparse.Namespace) -> Config:
+    """The run's Config from the preset of the detected layout, --config / --set and the options."""
+    from panotaichi.io import detect_layout
+
+    if args.resume and not args.config:
+        args.config = str(Path(args.resume) / "config.toml")
+    preset = args.format if args.format not in (None, "auto") else detect_layout(args.dataset)
+    cfg = config_from_args(args, preset=preset)
+    over: dict[str, dict] = {}
+    if args.gt_poses:
+        over.setdefault("tracking", {})["use_gt_poses"] = True
+    if args.no_panoptic:
+        over.setdefault("panoptic", {})["enabled"] = False
+    if args.sequential:
+        over.setdefault("pipeline", {})["sequential"] = True
+    if args.spawn:
+        over.setdefault("record", {})["spawn"] = True
+    if args.connect is not None:
+        over.setdefault("record", {})["connect"] = args.connect
+    if args.mcap:
+        over.setdefault("record", {})["mcap"] = args.mcap
+    if args.eval_every is not None:
+        over.setdefault("eval", {})["eval_every"] = args.eval_every
+    return apply_overrides(cfg, over, "command line") if over else cfg
+
+
+def default_run_dir(dataset: str) -> Path:
+    name = Path(dataset).resolve().name.removesuffix(".mcap") or "scene"
+    return Path("recordings") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def run(args: argparse.Namespace) -> int:
+    from panotaichi import backend
+    from panotaichi.pipeline import StageError
+    from panotaichi.pipeline import run as run_pipeline
+
+    cfg = build_config(args)
+    run_dir = Path(args.resume) if args.resume else Path(args.out) if args.out else default_run_dir(args.dataset)
+    b = cfg.backend
+    info = backend.init(arch=b.arch, threads=b.threads or None, offline_cache=b.offline_cache,
+                        torch_threads=b.torch_threads)
+    print(f"panotaichi stream: {args.dataset} -> {run_dir} (Taichi on {info.arch}: {info.device}; "
+          f"{'sequential' if cfg.pipeline.sequential else 'threaded'})", file=sys.stderr)
+    try:
+        metrics = run_pipeline(args.dataset, cfg, run_dir, resume=bool(args.resume), evaluate=args.eval,
+                               progress=not args.no_progress)
+    except StageError as e:
+        if isinstance(e.error, UserError):
+            raise e.error from None  # a user error raised inside a stage: one line, no traceback
+        traceback.print_exception(e.error, file=sys.stderr)
+        print(f"panotaichi stream: error: {e}\n  what was done so far is in {run_dir}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"panotaichi stream: interrupted; what was done so far is in {run_dir} "
+              f"(continue with --resume {run_dir})", file=sys.stderr)
+        return 130
+    print(summary(run_dir, metrics))
+    return 0
+
+
+def summary(run_dir: Path, metrics: dict) -> str:
+    lines = [f"run folder: {run_dir}",
+             f"  {metrics['frames']} frames, {metrics['fps']:.2f} frames/s, {metrics['gaussians']} Gaussians"
+             if metrics.get("fps") else f"  {metrics['frames']} frames, {metrics['gaussians']} Gaussians",
+             f"  recording: {run_dir / 'recording.rrd'} (rerun {run_dir / 'recording.rrd'})"]
+    scores = metrics.get("eval")
+    if scores:
+        from panotaichi.eval.report import format_table
+
+        lines.append(format_table(scores))
+    return "\n".join(lines)

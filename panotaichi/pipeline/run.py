@@ -1,0 +1,255 @@
+"""One SLAM run over a scene into a run folder (FORMATS.md): the only driver of the stages.
+
+    RUN/config.toml      the full configuration of the run
+    RUN/recording.rrd    the Rerun recording (valid on a normal end, Ctrl-C and a stage failure)
+    RUN/trajectory.txt   TUM poses of the frames done, rewritten after every frame
+    RUN/checkpoint.pt    core + lifter state, every `pipeline.checkpoint_every` frames and at exit
+    RUN/map.ply          the Gaussian map (3DGS PLY), at exit
+    RUN/renders/         the final map rendered at every evaluated frame (eval's convention)
+    RUN/panoptic/        the final map's panoptic labels at the same frames (COCO panoptic)
+    RUN/metrics.json     timings, frames/s, Gaussians; with `evaluate`, the eval report
+
+`--resume RUN` loads the checkpoint, reopens the scene after the last frame done and continues
+the trajectory; the previous recording is kept as `recording.partK.rrd` and merged back into
+`recording.rrd` at the end.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from panotaichi.config import Config, save_config
+from panotaichi.errors import UserError
+from panotaichi.eval.report import write_render
+from panotaichi.io import open_scene
+from panotaichi.io.labels import PanopticWriter
+from panotaichi.pipeline.checkpoint import load_checkpoint, save_checkpoint
+from panotaichi.pipeline.runner import Runner, StageError, parse_fail_at
+from panotaichi.pipeline.stages import (LiftingStage, MapClock, MappingStage, RecordingStage, TrackingStage,
+                                       Trajectory, to_numpy)
+from panotaichi.record.mcap_writer import McapRecorder
+from panotaichi.record.readback import rerun_cli
+from panotaichi.record.rerun_recorder import RerunRecorder
+
+RRD = "recording.rrd"
+
+
+def default_core(cfg: Config, intrinsics):
+    try:
+        from panotaichi.slam import SlamCore
+    except ImportError as e:
+        raise UserError(f"the SLAM core (panotaichi.slam.SlamCore) is not available: {e}") from None
+    return SlamCore(cfg, intrinsics)
+
+
+def default_lifter(cfg: Config, intrinsics, categories, gmap):
+    """The panoptic lifter, or None (with the reason) when this build has none."""
+    try:
+        from panotaichi.panoptic import PanopticLifter
+    except ImportError as e:
+        return None, f"panoptic lifting is not available in this build ({e})"
+    return PanopticLifter(cfg, intrinsics, categories, gmap), None
+
+
+def _say(msg: str) -> None:
+    tqdm.write(msg, file=sys.stderr)
+
+
+def _merge_parts(run_dir: Path) -> None:
+    """Fold recording.partK.rrd (earlier segments of a resumed run) into recording.rrd."""
+    parts = sorted(run_dir.glob("recording.part*.rrd"))
+    if not parts:
+        return
+    merged = run_dir / "recording.merged.rrd"
+    p = subprocess.run([*rerun_cli(), "rrd", "merge", *map(str, parts), str(run_dir / RRD), "-o", str(merged)],
+                       capture_output=True, text=True)
+    if p.returncode == 0 and merged.is_file():
+        os.replace(merged, run_dir / RRD)
+        for part in parts:
+            part.unlink()
+    else:
+        _say(f"warning: could not merge the resumed recording parts ({p.stderr.strip()[-200:]}); "
+             f"open them together: rerun {run_dir}/recording*.rrd")
+
+
+def _slice_after(cfg: Config, done: int) -> Config:
+    """The reader options that start after the first `done` frames of the sliced sequence."""
+    r = cfg.reader
+    return replace(cfg, reader=replace(r, start=r.start + done * r.stride,
+                                       max_frames=max(r.max_frames - done, 0) if r.max_frames else 0))
+
+
+def _offset_frames(scene, offset: int):
+    for f in scene:
+        yield f.with_(index=f.index + offset) if offset else f
+
+
+def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool = False, evaluate: bool = False,
+        core_factory=default_core, lifter_factory=default_lifter, progress: bool = True) -> dict:
+    """Run SLAM on the scene into run_dir; returns metrics.json's contents.
+
+    Raises StageError when a stage fails and KeyboardInterrupt on Ctrl-C, after writing what
+    was done so far. `core_factory(cfg, intrinsics)` and `lifter_factory(cfg, intrinsics,
+    categories, gmap) -> (lifter or None, reason)` build the stage objects.
+    """
+    run_dir = Path(run_dir)
+    fail_at = parse_fail_at(cfg.pipeline.fail_at)
+    ck = None
+    if resume:
+        ck = load_checkpoint(run_dir)
+    elif (run_dir / RRD).exists() or (run_dir / "checkpoint.pt").exists():
+        raise UserError("holds a run already: pass --resume to continue it, or another --out", run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+
+    full = open_scene(scene_dir, cfg.reader)
+    total, intrinsics, categories = len(full), full.intrinsics, full.categories
+    has_gt, has_labels = full.has_poses, full.has_pseudo_labels
+    full.close()
+    rows = ck["rows"] if ck else []
+    offset = rows[-1][0] + 1 if rows else 0
+
+    core = core_factory(cfg, intrinsics)
+    lifter, why = None, None
+    if not cfg.panoptic.enabled:
+        why = "panoptic lifting is off (--no-panoptic)"
+    elif not has_labels:
+        why = f"the scene has no pseudo-labels ({scene_dir}/panoptic_pred/)"
+    else:
+        lifter, why = lifter_factory(cfg, intrinsics, categories, core.gmap)
+    if why:
+        _say(f"geometry only: {why}")
+    if ck:
+        core.load_state_dict(ck["core"])
+        if lifter is not None and ck["lifter"] is not None:
+            lifter.load_state_dict(ck["lifter"])
+    save_config(cfg, run_dir / "config.toml")
+
+    if resume and (run_dir / RRD).exists():
+        k = len(list(run_dir.glob("recording.part*.rrd")))
+        os.replace(run_dir / RRD, run_dir / f"recording.part{k}.rrd")
+    recorder = RerunRecorder(run_dir / RRD, intrinsics, categories if lifter is not None or has_labels else None,
+                             cfg.record, recording_id=ck["recording_id"] if ck else None, has_gt=has_gt)
+    recorder.restore_trajectory(np.array([r[3][:3, 3] for r in rows]).reshape(-1, 3))
+    mcap = McapRecorder(cfg.record.mcap, intrinsics) if cfg.record.mcap else None
+    trajectory = Trajectory(run_dir / "trajectory.txt", rows)
+    bar = tqdm(total=total, initial=offset, desc="stream", unit="frame", file=sys.stderr, disable=not progress,
+               dynamic_ncols=True)
+    record = RecordingStage(core, lifter, trajectory, recorder, mcap, cfg.record.map_points_every, bar)
+    stop = threading.Event()
+    # Sequential runs map frame t before tracking t+1 anyway; threaded ones wait only without overlap.
+    clock = MapClock(stop) if not (cfg.pipeline.overlap or cfg.pipeline.sequential) else None
+    stages = [TrackingStage(core, clock), MappingStage(core, clock), LiftingStage(lifter), record]
+    skipped0 = ck["skipped"] if ck else 0
+    scene = None
+
+    def checkpoint() -> None:
+        save_checkpoint(run_dir, core, lifter, trajectory.rows, recorder.recording_id,
+                        skipped0 + (scene.skipped if scene is not None else 0))
+
+    every = max(cfg.pipeline.checkpoint_every, 0)
+
+    def due(f) -> bool:
+        return every > 0 and (f.index + 1) % every == 0
+
+    def barrier(f) -> bool:
+        # Frame 1 is tracked only once frame 0 is mapped: the bare initialisation has no
+        # silhouette above the tracking threshold to track against.
+        return f.index == 0 or due(f)
+
+    status, t0 = "complete", time.perf_counter()
+    recorder.event(f"run {'resumed at frame ' + str(offset) if offset else 'started'}: {scene_dir}"
+                   f"{' (' + why + ')' if why else ''}")
+    try:
+        if offset < total:
+            scene = open_scene(scene_dir, _slice_after(cfg, offset).reader)
+            Runner(_offset_frames(scene, offset), stages, sequential=cfg.pipeline.sequential,
+                   queue_size=cfg.pipeline.queue_size,
+                   barrier=barrier, on_barrier=lambda f: checkpoint() if due(f) else None,
+                   fail_at=fail_at, stop=stop).run()
+    except StageError as e:
+        status = "failed"
+        recorder.event(str(e), "error")
+        raise
+    except KeyboardInterrupt:
+        status = "interrupted"
+        recorder.event("interrupted (Ctrl-C)", "warning")
+        raise
+    finally:
+        bar.close()
+        metrics = _finish(run_dir, cfg, scene_dir, core, lifter, trajectory, record, recorder, mcap, categories,
+                          checkpoint, status, time.perf_counter() - t0, offset, evaluate and status == "complete",
+                          progress)
+        if scene is not None:
+            scene.close()
+    return metrics
+
+
+def _finish(run_dir, cfg, scene_dir, core, lifter, trajectory, record, recorder, mcap, categories, checkpoint,
+            status, seconds, offset, evaluate, progress) -> dict:
+    """Everything that must reach the disk however the run ended; each step on its own."""
+    def attempt(what, fn):
+        try:
+            fn()
+        except Exception as e:  # one failed output must not cost the others
+            _say(f"warning: could not write {what}: {type(e).__name__}: {e}")
+
+    done = len(trajectory.rows) - offset
+    attempt("the checkpoint", checkpoint)
+    if trajectory.rows:
+        attempt("map.ply", lambda: core.gmap.save_ply(run_dir / "map.ply"))
+    if status == "complete" and trajectory.rows:
+        attempt("the final renders", lambda: _final_outputs(run_dir, cfg, core, lifter, trajectory, categories,
+                                                           progress))
+    per_stage = {st: float(np.mean(v)) for st, v in record.seconds.items()}
+    metrics = {
+        "status": status,
+        "frames": len(trajectory.rows),
+        "frames_this_session": done,
+        "seconds": seconds,
+        "fps": done / seconds if seconds > 0 else None,
+        "sequential": cfg.pipeline.sequential,
+        "seconds_per_frame": per_stage,
+        "gaussians": int(core.gmap.n),
+        "panoptic": lifter is not None,
+    }
+    if record.ate_cm is not None:
+        metrics["ate_rmse_cm_online"] = record.ate_cm
+    if evaluate:
+        def score():
+            from panotaichi.eval.report import evaluate_run
+
+            metrics["eval"] = evaluate_run(run_dir, scene_dir, cfg.reader, cfg.eval, progress=progress)
+        attempt("the evaluation", score)
+    attempt("metrics.json", lambda: (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n"))
+    recorder.event(f"run {status}: {len(trajectory.rows)} frames, {metrics['gaussians']} Gaussians")
+    recorder.close()
+    if mcap is not None:
+        mcap.close()
+    _merge_parts(run_dir)
+    return metrics
+
+
+def _final_outputs(run_dir, cfg, core, lifter, trajectory, categories, progress) -> None:
+    """Render the final map at every evaluated frame's estimated pose: renders/ and panoptic/."""
+    every = max(cfg.eval.eval_every, 1)
+    picks = [r for r in trajectory.rows if r[0] % every == 0]
+    writer = PanopticWriter(run_dir / "panoptic", categories, flush_every=25) if lifter is not None else None
+    for index, name, _, pose in tqdm(picks, desc="final renders", unit="frame", file=sys.stderr,
+                                     disable=not progress, leave=False):
+        out = core.render(pose, layers="color")
+        write_render(run_dir, name, np.clip(to_numpy(out.color), 0, 1), to_numpy(out.depth))
+        if writer is not None:
+            ids, segments = lifter.render_panoptic(pose)
+            writer.write(name, ids, segments, image_id=index)
+    if writer is not None:
+        writer.close()

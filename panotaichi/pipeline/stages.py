@@ -1,0 +1,206 @@
+"""The stage objects of a run: tracking, mapping, lifting, recording. The runner schedules them.
+
+Each stage reads what earlier stages put in `frame.extras` and adds its own:
+
+    tracking   extras["pose"] (4,4) c2w, extras["track"] TrackResult
+    mapping    extras["map"] MapResult
+    lifting    extras["lift"] the lifter's result (keyframes only), or nothing
+    recording  logs to the .rrd / MCAP, appends the trajectory, advances the progress bar
+
+Events for the recording's text log go to extras["events"] as (level, text): logging time in
+Rerun is per thread, so only the recording stage logs.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from panotaichi.eval.metrics import ate_rmse, depth_l1, psnr
+from panotaichi.geometry import write_tum_trajectory
+from panotaichi.record.rerun_recorder import FrameLog, RerunRecorder
+from panotaichi.types import Frame
+
+
+def _events(frame: Frame) -> list:
+    return frame.extras.setdefault("events", [])
+
+
+def to_numpy(x) -> np.ndarray:
+    """A torch tensor (any device) or array-like as a numpy array."""
+    return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
+
+
+class MapClock:
+    """The index of the last frame mapped, for a tracking stage that waits for it (no overlap)."""
+
+    def __init__(self, stop: threading.Event):
+        self.stop = stop
+        self.last = -1
+        self._cv = threading.Condition()
+
+    def mapped(self, index: int) -> None:
+        with self._cv:
+            self.last = index
+            self._cv.notify_all()
+
+    def wait(self, index: int) -> None:
+        """Block until frame `index` is mapped or the run stops."""
+        with self._cv:
+            while self.last < index and not self.stop.is_set():
+                self._cv.wait(0.1)
+
+
+class TrackingStage:
+    """clock: wait for the previous frame's mapping before tracking (pipeline.overlap off)."""
+
+    name = "tracking"
+
+    def __init__(self, core, clock: MapClock | None = None):
+        self.core = core
+        self.clock = clock
+        self._prev: int | None = None
+
+    def process(self, frame: Frame) -> Frame:
+        if self.clock is not None and self._prev is not None:
+            self.clock.wait(self._prev)
+        self._prev = frame.index
+        res = self.core.track(frame)
+        frame.extras["pose"] = np.asarray(res.pose, dtype=np.float64)
+        frame.extras["track"] = res
+        return frame
+
+
+class MappingStage:
+    name = "mapping"
+
+    def __init__(self, core, clock: MapClock | None = None):
+        self.core = core
+        self.clock = clock
+
+    def process(self, frame: Frame) -> Frame:
+        res = self.core.map(frame, frame.extras["pose"])
+        frame.extras["map"] = res
+        if self.clock is not None:
+            self.clock.mapped(frame.index)
+        ev = _events(frame)
+        if res.is_keyframe:
+            ev.append(("info", f"frame {frame.index}: keyframe, window of {len(res.window)} views"))
+        if res.added:
+            ev.append(("debug", f"frame {frame.index}: {res.added} Gaussians added"))
+        if res.pruned:
+            ev.append(("info", f"frame {frame.index}: {res.pruned} Gaussians pruned"))
+        return frame
+
+
+class LiftingStage:
+    """Spatial-temporal lifting of the pseudo-labels into the map's semantic layer, at keyframes.
+
+    lifter None: the run is geometry only and this stage passes frames through.
+    """
+
+    name = "lifting"
+
+    def __init__(self, lifter):
+        self.lifter = lifter
+
+    def process(self, frame: Frame) -> Frame:
+        res = frame.extras["map"]
+        if self.lifter is not None and res.is_keyframe and res.window:
+            frame.extras["lift"] = self.lifter.lift(res.window)
+        return frame
+
+
+class Trajectory:
+    """The poses of the frames done so far; trajectory.txt is rewritten atomically after each."""
+
+    def __init__(self, path: Path, rows: list | None = None):
+        self.path = path
+        self.rows: list[tuple[int, str, float, np.ndarray]] = list(rows or [])  # (index, name, t, pose)
+
+    def append(self, frame: Frame, pose: np.ndarray) -> None:
+        self.rows.append((frame.index, frame.name, float(frame.timestamp), pose))
+        self.write()
+
+    def write(self) -> None:
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        write_tum_trajectory(tmp, [r[2] for r in self.rows], [r[3] for r in self.rows])
+        os.replace(tmp, self.path)
+
+    def positions(self) -> np.ndarray:
+        return np.array([r[3][:3, 3] for r in self.rows]).reshape(-1, 3)
+
+
+class RecordingStage:
+    """Renders the map at the estimated pose, logs the frame, appends the trajectory."""
+
+    name = "recording"
+
+    def __init__(self, core, lifter, trajectory: Trajectory, recorder: RerunRecorder | None,
+                 mcap=None, map_points_every: int = 10, progress=None):
+        self.core = core
+        self.lifter = lifter
+        self.trajectory = trajectory
+        self.recorder = recorder
+        self.mcap = mcap
+        self.map_points_every = max(0, map_points_every)
+        self.progress = progress
+        self.gt_positions: list[np.ndarray] = []
+        self.seconds: dict[str, list[float]] = {}  # stage -> seconds per frame
+        self.ate_cm: float | None = None
+
+    def process(self, frame: Frame) -> Frame:
+        t0 = time.perf_counter()
+        pose = frame.extras["pose"]
+        out = self.core.render(pose, layers="color")
+        color = np.clip(to_numpy(out.color), 0.0, 1.0)
+        depth = to_numpy(out.depth)
+        gt_color = frame.color.astype(np.float32) / 255.0
+        scalars = {"quality/psnr": psnr(color, gt_color), "quality/depth_l1_cm": depth_l1(depth, frame.depth) * 100}
+        tr, mp = frame.extras.get("track"), frame.extras.get("map")
+        if tr is not None:
+            scalars["tracking/loss"] = tr.loss
+            scalars["tracking/iterations"] = tr.iterations
+        if mp is not None:
+            scalars["map/gaussians"] = mp.n_gaussians
+            scalars["mapping/loss"] = mp.loss
+        lift = frame.extras.get("lift")
+        if lift is not None:
+            scalars["lifting/loss"] = lift.loss
+        for st, s in frame.extras.get("seconds", {}).items():
+            self.seconds.setdefault(st, []).append(s)
+            scalars[f"time/{st}_ms"] = s * 1000.0
+        self.trajectory.append(frame, pose)
+        if frame.pose_gt is not None:
+            self.gt_positions.append(np.asarray(frame.pose_gt)[:3, 3])
+            if len(self.gt_positions) == len(self.trajectory.rows) and len(self.gt_positions) >= 3:
+                self.ate_cm = ate_rmse(self.trajectory.positions(), np.array(self.gt_positions)) * 100.0
+                scalars["ate/ate_rmse_cm"] = self.ate_cm
+        panoptic = None
+        if self.lifter is not None:
+            panoptic = self.lifter.render_panoptic(pose)
+        points = None
+        if self.map_points_every and frame.index % self.map_points_every == 0:
+            snap = self.core.gmap.snapshot()
+            points = (to_numpy(snap.means), to_numpy(snap.colors))
+        if self.recorder is not None:
+            self.recorder.log_frame(FrameLog(
+                index=frame.index, color=frame.color, depth=frame.depth, pose=pose, render_color=color,
+                render_depth=depth, panoptic=panoptic, pseudo_labels=frame.pseudo_labels,
+                pose_gt=frame.pose_gt, scalars=scalars, events=frame.extras.get("events", []),
+                map_points=points))
+        if self.mcap is not None:
+            self.mcap.write_frame(frame.timestamp, frame.color, frame.depth, pose, color)
+        if self.progress is not None:
+            post = {"loss": f"{tr.loss:.4f}" if tr is not None else "-"}
+            if self.ate_cm is not None:
+                post["ATE"] = f"{self.ate_cm:.2f}cm"
+            self.progress.set_postfix(post, refresh=False)
+            self.progress.update(1)
+        # The runner times a stage after it returns; this one's own time only goes to metrics.json.
+        self.seconds.setdefault(self.name, []).append(time.perf_counter() - t0)
+        return frame

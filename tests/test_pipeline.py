@@ -1,0 +1,202 @@
+"""The pipeline's machinery with test doubles of the core and lifter (fast, deterministic).
+
+Scheduling (threaded vs sequential give the same results; threads really overlap), a stage
+failure and Ctrl-C mid-run (what is on disk afterwards), resume, and the recording read back.
+"""
+
+from __future__ import annotations
+
+import _thread
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+import rerun_bindings
+
+from panotaichi.config import Config, apply_overrides
+from panotaichi.geometry import read_tum_trajectory
+from panotaichi.io import open_scene
+from panotaichi.pipeline import Runner, StageError, run
+from panotaichi.pipeline.checkpoint import load_checkpoint
+from panotaichi.record.readback import RrdContents, verify_rrd
+from panotaichi.record.rerun_recorder import IMG
+from tests.test_pipeline_fakes import factories, fake_pose, tiny_scene
+
+N = 8
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    return tiny_scene(tmp_path_factory.mktemp("scene") / "s", frames=N)
+
+
+def config(**sets) -> Config:
+    over: dict = {"record": {"map_points_every": 3}, "pipeline": {"checkpoint_every": 3}}
+    for key, value in sets.items():
+        sec, name = key.split("__")
+        over.setdefault(sec, {})[name] = value
+    return apply_overrides(Config(), over)
+
+
+def _expected(scene_dir) -> list[np.ndarray]:
+    with open_scene(scene_dir) as s:
+        return [fake_pose(f) for f in s]
+
+
+def test_threaded_and_sequential_same_results_threads_overlap(scene, tmp_path):
+    made_t, made_s = [], []
+    m_t = run(scene, config(), tmp_path / "t", core_factory=factories(0.02, made_t)[0],
+              lifter_factory=factories(0.02, made_t)[1], progress=False)
+    m_s = run(scene, config(pipeline__sequential=True), tmp_path / "s", core_factory=factories(0.02, made_s)[0],
+              lifter_factory=factories(0.02, made_s)[1], progress=False)
+    assert m_t["status"] == m_s["status"] == "complete" and m_t["frames"] == m_s["frames"] == N
+    t_t, p_t = read_tum_trajectory(tmp_path / "t" / "trajectory.txt")
+    t_s, p_s = read_tum_trajectory(tmp_path / "s" / "trajectory.txt")
+    assert np.array_equal(t_t, np.arange(N)) and np.array_equal(t_t, t_s)
+    assert np.allclose(p_t, p_s, atol=1e-9) and np.allclose(p_t, _expected(scene), atol=1e-8)
+    for made in (made_t, made_s):
+        core, lifter = made
+        assert core.tracked == list(range(N))  # every stage sees the frames in order
+        assert [i for w, i, *_ in core.calls if w == "map"] == list(range(N))
+        assert lifter.lifted == [0, 2, 4, 6]  # lifting at the keyframes only
+
+    def overlaps(core):
+        calls = {(w, i): (a, b) for w, i, a, b in core.calls}
+        return [i for i in range(1, N - 1) if calls["track", i + 1][0] < calls["map", i][1]]
+
+    assert overlaps(made_t[0]), "threaded: tracking of t+1 should run while t is mapped"
+    assert not overlaps(made_s[0])
+    # Frame 1 is tracked only after frame 0 is mapped (and recorded), in both modes.
+    calls = {(w, i): (a, b) for w, i, a, b in made_t[0].calls}
+    assert calls["track", 1][0] >= calls["map", 0][1]
+    assert set(m_t["seconds_per_frame"]) == {"reader", "tracking", "mapping", "lifting", "recording"}
+
+
+def test_no_overlap_option_tracks_after_mapping(scene, tmp_path):
+    made = []
+    core_f, lift_f = factories(0.02, made)
+    run(scene, config(pipeline__overlap=False), tmp_path / "r", core_factory=core_f, lifter_factory=lift_f,
+        progress=False)
+    calls = {(w, i): (a, b) for w, i, a, b in made[0].calls}
+    assert all(calls["track", i + 1][0] >= calls["map", i][1] for i in range(N - 1))
+
+
+def _check_partial(run_dir, before: int):
+    """After a failure or interrupt: trajectory of frames 0..k-1 (k <= before), valid .rrd with the
+    same frames, a checkpoint holding that trajectory, metrics.json."""
+    stamps, poses = read_tum_trajectory(run_dir / "trajectory.txt")
+    k = len(stamps)
+    assert 1 <= k <= before and np.array_equal(stamps, np.arange(k))
+    rrd = run_dir / "recording.rrd"
+    assert rerun_bindings.check_for_rrd_footer(str(rrd))
+    ok, out = verify_rrd(rrd)
+    assert ok, out
+    logged = RrdContents(rrd).poses()
+    assert sorted(logged) == list(range(k))
+    ck = load_checkpoint(run_dir)
+    assert [r[0] for r in ck["rows"]] == list(range(k))
+    assert np.allclose(np.array([r[3] for r in ck["rows"]]), poses, atol=1e-8)
+    return k
+
+
+@pytest.mark.parametrize("sequential", [False, True])
+def test_stage_failure_mid_run_then_resume(scene, tmp_path, sequential):
+    cfg = config(pipeline__sequential=sequential, pipeline__fail_at="mapping:5")
+    core_f, lift_f = factories(0.01)
+    with pytest.raises(StageError) as err:
+        run(scene, cfg, tmp_path / "r", core_factory=core_f, lifter_factory=lift_f, progress=False)
+    assert err.value.stage == "mapping" and err.value.frame == 5 and "pipeline.fail_at" in str(err.value)
+    k = _check_partial(tmp_path / "r", before=5)
+    assert json.loads((tmp_path / "r" / "metrics.json").read_text())["status"] == "failed"
+    # An existing run folder is not overwritten by accident.
+    with pytest.raises(Exception, match="--resume"):
+        run(scene, config(), tmp_path / "r", core_factory=core_f, lifter_factory=lift_f, progress=False)
+    made = []
+    core_f, lift_f = factories(0.0, made)
+    m = run(scene, config(pipeline__sequential=sequential), tmp_path / "r", resume=True, core_factory=core_f,
+            lifter_factory=lift_f, progress=False)
+    assert m["status"] == "complete" and m["frames"] == N and m["frames_this_session"] == N - k
+    assert made[0].tracked[-(N - k):] == list(range(k, N))  # continued after the last frame done
+    stamps, poses = read_tum_trajectory(tmp_path / "r" / "trajectory.txt")
+    assert np.array_equal(stamps, np.arange(N)) and np.allclose(poses, _expected(scene), atol=1e-8)
+    # The earlier part of the recording was merged back: one .rrd with every frame.
+    assert not list((tmp_path / "r").glob("recording.part*.rrd"))
+    assert sorted(RrdContents(tmp_path / "r" / "recording.rrd").poses()) == list(range(N))
+
+
+def test_ctrl_c_in_process_keeps_outputs(scene, tmp_path):
+    """Ctrl-C (KeyboardInterrupt in the main thread) at frame 3: stops, writes, re-raises."""
+    core_f, lift_f = factories(0.05)
+
+    def interrupting(cfg, intr):
+        core = core_f(cfg, intr)
+        track = core.track
+
+        def track_and_interrupt(frame):
+            if frame.index == 3:
+                _thread.interrupt_main()
+            return track(frame)
+
+        core.track = track_and_interrupt
+        return core
+
+    with pytest.raises(KeyboardInterrupt):
+        run(scene, config(), tmp_path / "r", core_factory=interrupting, lifter_factory=lift_f, progress=False)
+    _check_partial(tmp_path / "r", before=4)
+    assert json.loads((tmp_path / "r" / "metrics.json").read_text())["status"] == "interrupted"
+
+
+def test_recording_has_every_frame_and_the_trajectory(scene, tmp_path):
+    core_f, lift_f = factories()
+    run(scene, config(), tmp_path / "r", core_factory=core_f, lifter_factory=lift_f, progress=False)
+    rrd = RrdContents(tmp_path / "r" / "recording.rrd")
+    frames = set(range(N))
+    for sub, comp in [("input/rgb", "EncodedImage:blob"), ("input/depth", "DepthImage:buffer"),
+                      ("render/rgb", "EncodedImage:blob"), ("render/depth", "DepthImage:buffer"),
+                      ("render/semantic", "SegmentationImage:buffer"), ("render/instance", "SegmentationImage:buffer"),
+                      ("input/semantic", "SegmentationImage:buffer"), ("input/instance", "SegmentationImage:buffer")]:
+        assert rrd.frames(f"{IMG}/{sub}", comp) == frames, sub
+    for name in ("tracking/loss", "tracking/iterations", "quality/psnr", "quality/depth_l1_cm", "map/gaussians",
+                 "time/tracking_ms", "time/mapping_ms"):
+        assert rrd.frames(f"metrics/{name}", "Scalars:scalars") == frames, name
+    assert rrd.frames("world/map", "Points3D:positions") == {0, 3, 6}
+    assert rrd.rows[f"{IMG}/render/semantic"]["AnnotationContext:context"]  # class names and colours
+    stamps, poses = read_tum_trajectory(tmp_path / "r" / "trajectory.txt")
+    logged = rrd.poses()
+    assert np.allclose(np.array([logged[i] for i in range(N)]), poses, atol=1e-5)  # float32 in the .rrd
+    assert np.allclose(rrd.last_strip("world/trajectory/estimated"), poses[:, :3, 3], atol=1e-5)
+    gt = rrd.last_strip("world/trajectory/gt")
+    assert gt.shape == (N, 3) and not np.allclose(gt, poses[:, :3, 3])  # the fake drifts 1 mm per frame
+    metrics = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    assert metrics["ate_rmse_cm_online"] > 0 and metrics["gaussians"] == 4 * N
+
+
+def test_runner_reraises_first_error_and_stops_every_thread():
+    class Boom:
+        name = "boom"
+
+        def process(self, f):
+            if f.index == 2:
+                raise ValueError("bad frame")
+            return f
+
+    class Slow:
+        name = "slow"
+
+        def process(self, f):
+            time.sleep(0.01)
+            return f
+
+    from panotaichi.types import Frame
+
+    def frames():
+        for i in range(1000):
+            yield Frame(i, i, float(i), f"f{i}", np.zeros((1, 1, 3), np.uint8), np.zeros((1, 1), np.float32), None)
+
+    before = threading.active_count()
+    for sequential in (False, True):
+        with pytest.raises(StageError, match="stage boom failed at frame 2: ValueError: bad frame"):
+            Runner(frames(), [Slow(), Boom(), Slow()], sequential=sequential).run()
+    assert threading.active_count() == before
