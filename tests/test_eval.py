@@ -106,7 +106,12 @@ def test_pseudo_labels_score_below_ground_truth(scene_dir):
     assert pred["pq_th"] > 60 and pred["pq_scene_th"] == pytest.approx(0.0) and pred["pq_scene"] < 60
     assert pred["id_consistency"] < gt["id_consistency"]
     assert set(pred) >= {"miou", "pq", "sq", "rq", "pq_scene", "frames"}
-    assert pred["frames"] == N
+    assert pred["frames"] == N and "per_class" not in pred
+    rows = evaluate_labels(scene_dir, "pred", progress=False, per_class=True)["per_class"]
+    assert set(rows) == {"wall", "chair", "table"}
+    assert rows["wall"]["pq_scene"] > 80 and rows["chair"]["pq_scene"] == 0.0
+    assert np.mean([r["iou"] for r in rows.values()]) == pytest.approx(pred["miou"])
+    assert np.mean([r["pq"] for r in rows.values()]) == pytest.approx(pred["pq"])
 
 
 def test_eval_every_and_auto_size(scene_dir, tmp_path):
@@ -144,6 +149,8 @@ def test_cli_table_json_and_errors(scene_dir, tmp_path, capsys):
     assert "PQ scene-level" in table and "ATE RMSE" in table and "inf dB" in table
     assert main(["eval", "--labels-only", str(scene_dir), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["pq"] < 100
+    assert main(["eval", "--labels-only", str(scene_dir), "--per-class"]) == 0
+    assert "chair" in capsys.readouterr().out
     assert main(["eval", "--labels-only", str(tmp_path), str(scene_dir)]) == 2
     assert "expected SCENE_DIR with --labels-only" in capsys.readouterr().err
     assert main(["eval", str(tmp_path / "nope"), str(scene_dir)]) == 2

@@ -33,6 +33,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--labels-only", action="store_true",
                    help="score the scene's panoptic_pred/ against its panoptic_gt/; takes only SCENE_DIR")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    p.add_argument("--per-class", action="store_true", help="also list IoU and PQ/SQ/RQ of every class")
     p.add_argument("--eval-every", type=int, default=None, metavar="N",
                    help="score labels and renders of every N-th frame only (default: every frame)")
     add_reader_options(p)
@@ -52,8 +53,8 @@ def run(args: argparse.Namespace) -> int:
     if args.eval_every is not None:
         cfg = apply_overrides(cfg, {"eval": {"eval_every": args.eval_every}}, "--eval-every")
     if args.labels_only:
-        scores = evaluate_labels(args.paths[0], "pred", cfg.reader, cfg.eval)
+        scores = evaluate_labels(args.paths[0], "pred", cfg.reader, cfg.eval, per_class=args.per_class)
     else:
-        scores = evaluate_run(args.paths[0], args.paths[1], cfg.reader, cfg.eval)
+        scores = evaluate_run(args.paths[0], args.paths[1], cfg.reader, cfg.eval, per_class=args.per_class)
     print(json.dumps(json_ready(scores)) if args.json else format_table(scores))
     return 0

@@ -115,7 +115,7 @@ class _LabelScores:
             self.ids.update(pred.ids, frame.depth, frame.pose_gt, index=frame.index)
         self.frames += 1
 
-    def result(self) -> dict:
+    def result(self, per_class: bool = False) -> dict:
         out: dict = {}
         if self.pq is not None and self.pq.frames:
             out["miou"] = self.confusion.miou()
@@ -123,6 +123,8 @@ class _LabelScores:
             for k in ("pq", "sq", "rq", "pq_th", "sq_th", "rq_th", "pq_st", "sq_st", "rq_st"):
                 out[k] = r[k]
             s = self.pq_scene.result()
+            if per_class:
+                out["per_class"] = self._per_class(r["per_class"], s["per_class"])
             out["pq_scene"], out["sq_scene"], out["rq_scene"] = s["pq"], s["sq"], s["rq"]
             # things carry the cross-view test: stuff is one segment per class at scene level too
             out["pq_scene_th"], out["pq_scene_st"] = s["pq_th"], s["pq_st"]
@@ -134,6 +136,19 @@ class _LabelScores:
                 out["id_consistency_pairs"] = r["pairs"]
                 out["id_gap"] = r["gap"]
         return {k: v for k, v in out.items() if v is not None}
+
+    def _per_class(self, frame_pq: dict, scene_pq: dict) -> dict:
+        """Class name -> IoU and PQ/SQ/RQ/TP/FP/FN (per frame) and scene-level PQ, present classes only."""
+        ious = self.confusion.iou()
+        cats = self.pq.counts.categories
+        out = {}
+        for cid in sorted(set(ious) | set(frame_pq)):
+            row = {"iou": 100.0 * ious[cid]} if cid in ious else {}
+            row.update(frame_pq.get(cid, {}))
+            if cid in scene_pq:
+                row["pq_scene"] = scene_pq[cid]["pq"]
+            out[cats[cid].name] = row
+        return out
 
 
 def _scene_reader_cfg(cfg_reader: ReaderConfig | None, size: tuple[int, int] | None) -> ReaderConfig:
@@ -149,8 +164,9 @@ def _frames(scene, progress: bool, what: str):
 
 
 def evaluate_run(run_dir: str | Path, scene_dir: str | Path, cfg_reader: ReaderConfig | None = None,
-                 cfg_eval: EvalConfig | None = None, progress: bool = True) -> dict:
-    """Score the run folder against the scene's ground truth; the dict has only the keys that apply.
+                 cfg_eval: EvalConfig | None = None, progress: bool = True, per_class: bool = False) -> dict:
+    """Score the run folder against the scene's ground truth; the dict has only the keys that apply
+    (with `per_class`, also "per_class": class name -> its IoU and PQ figures).
 
     Frames scored for labels and renders: those the run wrote, among every `eval_every`-th frame
     of the (sliced) scene. The trajectory is scored over all its associated poses.
@@ -213,7 +229,7 @@ def evaluate_run(run_dir: str | Path, scene_dir: str | Path, cfg_reader: ReaderC
         if acc.mean() is not None:
             out[key] = acc.mean()
     if scores is not None:
-        out.update(scores.result())
+        out.update(scores.result(per_class))
     if not out:
         raise InputError(f"nothing to score: the scene {scene_dir} has no ground truth for what the run wrote "
                          f"(poses for {TRAJECTORY}, panoptic_gt/ or poses for {PANOPTIC_DIR}/, frames for "
@@ -223,7 +239,7 @@ def evaluate_run(run_dir: str | Path, scene_dir: str | Path, cfg_reader: ReaderC
 
 
 def evaluate_labels(scene_dir: str | Path, which: str = "pred", cfg_reader: ReaderConfig | None = None,
-                    cfg_eval: EvalConfig | None = None, progress: bool = True) -> dict:
+                    cfg_eval: EvalConfig | None = None, progress: bool = True, per_class: bool = False) -> dict:
     """Score the scene's own labels (`which` = "pred": the pseudo-labels; "gt": ground truth
     against itself) against its panoptic_gt/, with the same label metrics as evaluate_run."""
     if which not in ("pred", "gt"):
@@ -245,7 +261,7 @@ def evaluate_labels(scene_dir: str | Path, which: str = "pred", cfg_reader: Read
             if frame.index % cfg.eval_every or pred is None:
                 continue
             scores.update(frame, pred, where)
-    out = scores.result()
+    out = scores.result(per_class)
     out["frames"] = scores.frames
     return out
 
@@ -271,6 +287,14 @@ def format_table(scores: dict) -> str:
         v = scores[key]
         text = str(v) if isinstance(v, int) else ("inf" if math.isinf(v) else f"{v:.4f}" if key == "ssim" else f"{v:.2f}")
         lines.append(f"{name:<24}{text:>10} {unit}".rstrip())
+    if "per_class" in scores:
+        lines.append("")
+        lines.append(f"{'class':<16}{'IoU':>7}{'PQ':>7}{'SQ':>7}{'RQ':>7}{'TP':>6}{'FP':>6}{'FN':>6}{'PQscene':>9}")
+        for name, row in scores["per_class"].items():
+            num = [f"{row[k]:7.1f}" if k in row else f"{'-':>7}" for k in ("iou", "pq", "sq", "rq")]
+            cnt = [f"{row[k]:6d}" if k in row else f"{'-':>6}" for k in ("tp", "fp", "fn")]
+            scene = f"{row['pq_scene']:9.1f}" if "pq_scene" in row else f"{'-':>9}"
+            lines.append(f"{name[:15]:<16}{''.join(num)}{''.join(cnt)}{scene}")
     return "\n".join(lines)
 
 
