@@ -162,16 +162,16 @@ class SynthConfig:
     noise: float = 1.0
     miss_small: float = 0.5  # P(a thing under small_area of the image is missed -> void)
     small_area: float = 0.01  # fraction of the image
-    miss_any: float = 0.05  # P(any thing is missed)
-    merge: float = 0.3  # P(two touching things are merged into one segment)
-    split: float = 0.2  # P(a thing is split in two along a random line)
-    confuse_thing: float = 0.2  # P(a thing's class flips to a confusable one, drawn per frame)
+    miss_any: float = 0.04  # P(any thing is missed)
+    merge: float = 0.25  # P(two touching things are merged into one segment)
+    split: float = 0.15  # P(a thing is split in two along a random line)
+    confuse_thing: float = 0.15  # P(a thing's class flips to a confusable one, drawn per frame)
     confuse_stuff: float = 0.05
     morph: float = 0.3  # P(a thing is eroded or dilated)
-    morph_px: float = 3.0  # largest erosion / dilation radius, pixels at 320 wide
-    warp_px: float = 2.5  # boundary wobble amplitude (a smooth random displacement), pixels at 320 wide
+    morph_px: float = 2.0  # largest erosion / dilation radius, pixels at 320 wide
+    warp_px: float = 2.0  # boundary wobble amplitude (a smooth random displacement), pixels at 320 wide
     boundary_void: float = 0.3  # P(a frame gets a one-pixel void band along its boundaries)
-    spurious: float = 1.0  # mean number of hallucinated segments per frame
+    spurious: float = 0.7  # mean number of hallucinated segments per frame
     min_area: float = 0.0004  # segments under this fraction of the image are dropped (times --noise)
     reader: ReaderConfig = field(default_factory=ReaderConfig)
     map: MapConfig = field(default_factory=MapConfig)

@@ -131,13 +131,15 @@ def _overlaps(a: np.ndarray, b: np.ndarray, margin: float = GAP) -> bool:
 
 def _place(inst: Instance, rng: np.random.Generator, parts: list, size: np.ndarray, center: np.ndarray,
            z0: float, angle: float) -> None:
-    """Rotate the parts about the footprint centre by `angle`, move to `center` at height z0."""
+    """Rotate the parts about the footprint centre by `angle`, move to `center` at height z0; all
+    parts of one call share one texture (one piece of furniture is made of one material)."""
     R = _yaw(angle)
     shift = np.array([size[0] / 2, size[1] / 2, 0.0])
+    tex = random_texture(rng, *PALETTE[inst.category])
     for V, F in parts:
         inst.vertices.append((V - shift) @ R.T + np.array([center[0], center[1], z0]))
         inst.triangles.append(F)
-        inst.textures.append(random_texture(rng, *PALETTE[inst.category]))
+        inst.textures.append(tex)
 
 
 FLOOR_ITEMS = ("table", "chair", "chair", "sofa", "cabinet", "cabinet", "bookshelf", "lamp", "plant", "box")
@@ -168,7 +170,7 @@ def generate_room(rng: np.random.Generator) -> Room:
         return Instance(category, CATEGORY_BY_NAME[category].id * 1000 + counts[category])
 
     placed: list[np.ndarray] = []  # footprints on the floor
-    n_floor = int(rng.integers(5, 9))
+    n_floor = int(rng.integers(5, 10))
     for _ in range(n_floor):
         category = FLOOR_ITEMS[int(rng.integers(len(FLOOR_ITEMS)))]
         parts, size = _shape(rng, category)

@@ -69,18 +69,32 @@ def random_texture(rng: np.random.Generator, hue: tuple[float, float], sat: tupl
 
 
 def albedo(tex: TextureTable, surface: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """surface (N,) index into tex; points (N,3) world metres -> (N,3) albedo in [0,1]."""
-    p = points.astype(np.float64)
-    noise = np.sin(np.einsum("nkc,nc->nk", tex.waves[surface], p) + tex.phases[surface]).mean(axis=1)
-    q = (p + tex.offset[surface]) / tex.period[surface, None]
-    kind = tex.pattern[surface]
-    checker = (np.floor(q).sum(axis=1) % 2) * 2 - 1
-    along = np.einsum("nc,nc->n", q, tex.axis[surface])
-    stripes = np.tanh(3 * np.sin(2 * np.pi * along))
-    rings = np.sin(2 * np.pi * np.linalg.norm(q[:, :2], axis=1) + 2 * noise)
-    pattern = np.select([kind == 1, kind == 2, kind == 3], [checker, stripes, rings], 0.0)
-    t = np.clip(0.5 + tex.noise_amp[surface] * noise * 2 + tex.pattern_amp[surface] * pattern, 0, 1)[:, None]
-    return tex.base[surface] * (1 - t) + tex.alt[surface] * t
+    """surface (N,) index into tex; points (N,3) world metres -> (N,3) float32 albedo in [0,1].
+
+    Pixels are grouped by surface so that each group evaluates only its own pattern with scalar
+    parameters (no per-pixel gathers of the parameter table).
+    """
+    out = np.empty((len(surface), 3), np.float32)
+    order = np.argsort(surface, kind="stable")
+    kinds, starts = np.unique(surface[order], return_index=True)
+    for s, lo, hi in zip(kinds.tolist(), starts.tolist(), starts[1:].tolist() + [len(order)]):
+        idx = order[lo:hi]
+        p = points[idx].astype(np.float32)
+        w = tex.waves[s].astype(np.float32)  # (K,3)
+        noise = np.sin(p[:, 0:1] * w[:, 0] + p[:, 1:2] * w[:, 1] + p[:, 2:3] * w[:, 2] + tex.phases[s]).mean(axis=1)
+        q = (p + tex.offset[s].astype(np.float32)) / np.float32(tex.period[s])
+        kind = PATTERNS[tex.pattern[s]]
+        if kind == "checker":
+            pattern = (np.floor(q).sum(axis=1) % 2) * 2 - 1
+        elif kind == "stripes":
+            pattern = np.tanh(3 * np.sin(2 * np.pi * (q @ tex.axis[s].astype(np.float32))))
+        elif kind == "rings":
+            pattern = np.sin(2 * np.pi * np.sqrt(q[:, 0] ** 2 + q[:, 1] ** 2) + 2 * noise)
+        else:
+            pattern = 0.0
+        t = np.clip(0.5 + tex.noise_amp[s] * noise * 2 + tex.pattern_amp[s] * pattern, 0, 1)[:, None]
+        out[idx] = tex.base[s] * (1 - t) + tex.alt[s] * t
+    return out
 
 
 def shade(albedo_rgb: np.ndarray, points: np.ndarray, normals: np.ndarray, view: np.ndarray,
