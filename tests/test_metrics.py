@@ -356,7 +356,14 @@ def test_id_consistency_consistent_and_relabelled():
         relabelled = np.where(noise, rng.integers(1, 21, ids.shape), relabelled)
         acc_r.update(relabelled, d, T)
     rc, rr = acc_c.result(), acc_r.result()
-    assert rc["pairs"] == 5 and rc["share"] == pytest.approx(1.0)
+    assert rc["pairs"] == 5 and rc["share"] == pytest.approx(1.0) and rc["share_any"] == pytest.approx(1.0)
+    # An object missed (void) in every other view: the ids that remain still agree, but
+    # share_any counts the pixels it leaves unlabelled in one view of a pair.
+    acc_v = M.IdConsistencyAccumulator(K, gap=3)
+    for k, (ids, d, T) in enumerate(zip(consistent, depths, poses)):
+        acc_v.update(np.where((ids == 4) & (k % 2 == 1), 0, ids), d, T)
+    rv = acc_v.result()
+    assert rv["share"] == pytest.approx(1.0) and 0.7 < rv["share_any"] < 0.95
     assert 0.4 < rr["share"] < 0.8
 
     # An occluder 1 m from the camera over columns 0-9, labelled with an id that changes every

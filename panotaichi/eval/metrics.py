@@ -517,7 +517,9 @@ class IdConsistencyAccumulator:
     pixels whose ids agree after the best one-to-one matching of the two frames' ids.
 
     Frames are keyed by their index, so a frame missing from a sequence only drops its own pairs;
-    the frames of the last `gap` indices are kept. `share` is pixel-weighted over all pairs;
+    the frames of the last `gap` indices are kept. `share` is pixel-weighted over all pairs and
+    counts the pixels labelled in both views; `share_any` also counts those labelled in one view
+    only (void in the other) as disagreeing, so an object that drops out of a view lowers it;
     `mean_pair` averages the per-pair shares.
     """
 
@@ -531,6 +533,7 @@ class IdConsistencyAccumulator:
         self._next = 0
         self.agree = 0
         self.total = 0
+        self.one_sided = 0
         self._pair_shares: list[float] = []
 
     def update(self, ids: np.ndarray, depth: np.ndarray, pose: np.ndarray, index: int | None = None) -> None:
@@ -542,7 +545,9 @@ class IdConsistencyAccumulator:
         if earlier is not None:
             ids_a, depth_a, pose_a = earlier
             src, dst = covisible_correspondences(depth_a, pose_a, depth, pose, self.K, self.rel_tol)
-            agree, total = id_agreement(ids_a.ravel()[src], np.asarray(ids).ravel()[dst])
+            la, lb = ids_a.ravel()[src], np.asarray(ids).ravel()[dst]
+            agree, total = id_agreement(la, lb)
+            self.one_sided += int(np.count_nonzero((la != 0) != (lb != 0)))
             if total:
                 self.agree += agree
                 self.total += total
@@ -554,6 +559,7 @@ class IdConsistencyAccumulator:
     def result(self) -> dict:
         return {
             "share": self.agree / self.total if self.total else None,
+            "share_any": self.agree / (self.total + self.one_sided) if self.total + self.one_sided else None,
             "mean_pair": float(np.mean(self._pair_shares)) if self._pair_shares else None,
             "pairs": len(self._pair_shares),
             "gap": self.gap,

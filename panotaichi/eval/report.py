@@ -7,8 +7,9 @@ What is scored, when both sides exist:
 - `RUN/panoptic/` (COCO panoptic) against the scene's `panoptic_gt/`: `miou`, `pq`, `sq`, `rq`
   (and `pq_th`/`pq_st` ... for things and stuff), `pq_scene` (and `sq_scene`, `rq_scene`,
   `pq_scene_th`, `pq_scene_st`: stuff is one segment per class, as in Panoptic Lifting); and,
-  where the scene has depth and ground-truth poses, `id_consistency` (frames `id_gap` apart;
-  this one needs no label ground truth).
+  where the scene has depth and ground-truth poses, `id_consistency` (frames `id_gap` apart,
+  pixels labelled in both views) and `id_consistency_any` (a pixel labelled in one view only
+  counts as disagreeing); these need no label ground truth.
 - `RUN/renders/`, the render convention below: `psnr`, `ssim` (over the whole image) and
   `depth_l1_cm` (over pixels with valid ground-truth depth; pixels the renderer left empty count).
 
@@ -133,6 +134,7 @@ class _LabelScores:
             r = self.ids.result()
             if r["pairs"]:
                 out["id_consistency"] = 100.0 * r["share"]
+                out["id_consistency_any"] = 100.0 * r["share_any"]
                 out["id_consistency_pairs"] = r["pairs"]
                 out["id_gap"] = r["gap"]
         return {k: v for k, v in out.items() if v is not None}
@@ -276,7 +278,8 @@ def format_table(scores: dict) -> str:
         ("pq_th", "PQ things", "%"), ("pq_st", "PQ stuff", "%"),
         ("pq_scene", "PQ scene-level", "%"), ("sq_scene", "SQ scene-level", "%"), ("rq_scene", "RQ scene-level", "%"),
         ("pq_scene_th", "PQ scene-level things", "%"), ("pq_scene_st", "PQ scene-level stuff", "%"),
-        ("id_consistency", "id consistency", "%"), ("id_consistency_pairs", "id consistency pairs", ""),
+        ("id_consistency", "id consistency", "%"), ("id_consistency_any", "id consistency (+void)", "%"),
+        ("id_consistency_pairs", "id consistency pairs", ""),
         ("id_gap", "id consistency gap", "frames"), ("label_frames", "frames with labels", ""),
         ("frames", "frames scored", ""),
     ]
