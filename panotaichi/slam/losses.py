@@ -1,0 +1,47 @@
+"""Image losses in torch: masked L1 and SSIM (11x11 Gaussian window, sigma 1.5, as 3DGS/SplaTAM)."""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+import torch.nn.functional as F
+
+
+def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, reduce: str = "mean") -> torch.Tensor:
+    """pred, target (H,W) or (H,W,C); mask (H,W) bool. Mean or sum of |pred - target| over masked pixels."""
+    err = (pred - target).abs()
+    if err.ndim == 3:
+        err = err.sum(-1)  # channels of a pixel add up, as SplaTAM's per-pixel colour L1
+    err = err[mask]
+    if reduce == "sum":
+        return err.sum()
+    return err.sum() / max(int(mask.sum()), 1)
+
+
+@functools.lru_cache(maxsize=4)
+def _window(size: int, sigma: float, channels: int, device: str) -> torch.Tensor:
+    x = torch.arange(size, dtype=torch.float32) - (size - 1) / 2
+    g = torch.exp(-(x**2) / (2 * sigma**2))
+    g = g / g.sum()
+    return (g[:, None] * g[None, :]).expand(channels, 1, size, size).contiguous().to(device)
+
+
+def ssim(a: torch.Tensor, b: torch.Tensor, size: int = 11, sigma: float = 1.5) -> torch.Tensor:
+    """Mean SSIM of two images a, b (H,W,C) in [0,1] (zero padding at the borders, as 3DGS)."""
+    c = a.shape[-1]
+    x = a.permute(2, 0, 1)[None]
+    y = b.permute(2, 0, 1)[None]
+    w = _window(size, sigma, c, str(a.device))
+    pad = size // 2
+
+    def blur(t):
+        return F.conv2d(t, w, padding=pad, groups=c)
+
+    mx, my = blur(x), blur(y)
+    sxx = blur(x * x) - mx * mx
+    syy = blur(y * y) - my * my
+    sxy = blur(x * y) - mx * my
+    c1, c2 = 0.01**2, 0.03**2
+    s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
+    return s.mean()

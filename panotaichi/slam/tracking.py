@@ -1,0 +1,84 @@
+"""Camera tracking: Adam on the pose alone against a fixed map snapshot (SplaTAM's loss and rule).
+
+The pose is optimised as a correction (quaternion dq, translation dt) in the frame of the predicted
+camera: x_cam = R(dq) (R0 x + t0) + dt. Starting at identity, rotations turn about the camera
+centre rather than the world origin, which keeps rotation and translation decoupled, and the
+predicted camera-frame centres are computed once per frame instead of once per iteration.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from panotaichi.config import TrackingConfig
+from panotaichi.geometry import invert_pose, make_pose
+from panotaichi.kernels import render
+from panotaichi.map.gaussians import MapSnapshot
+from panotaichi.slam.keyframes import View
+from panotaichi.slam.losses import masked_l1
+from panotaichi.slam.pose import quat_to_rotmat_torch, world_to_camera
+from panotaichi.types import Intrinsics
+
+
+class TrackResult(NamedTuple):
+    pose: np.ndarray  # (4,4) camera-to-world, float64
+    loss: float  # the lowest tracking loss reached (the pose returned is the one that reached it)
+    iterations: int
+    seconds: float
+
+
+def render_snapshot(snap: MapSnapshot, means_cam: torch.Tensor, intr: Intrinsics, layers: str = "color"):
+    """Render a snapshot whose centres are already in the camera frame: means_cam (N,3)."""
+    K = torch.as_tensor(intr.K, dtype=means_cam.dtype, device=means_cam.device)
+    return render(means_cam, snap.colors, snap.radius, snap.opacity, snap.sem, snap.sem_radius,
+                  snap.sem_opacity, K, intr.width, intr.height, layers=layers)
+
+
+def tracking_loss(out, view: View, cfg: TrackingConfig) -> torch.Tensor:
+    """L1 depth + color_weight * L1 colour over pixels with depth and silhouette > threshold."""
+    mask = (view.depth > 0) & (out.alpha.detach() > cfg.silhouette_threshold)
+    return (masked_l1(out.depth, view.depth, mask)
+            + cfg.color_weight * masked_l1(out.color, view.color, mask))
+
+
+def track_frame(snap: MapSnapshot, view: View, init_c2w: np.ndarray, intr: Intrinsics,
+                cfg: TrackingConfig) -> tuple[np.ndarray, float, int]:
+    """Refine the pose of `view` from init_c2w (4,4). Returns (best c2w, best loss, iterations run)."""
+    with torch.no_grad():
+        base = world_to_camera(snap.means, init_c2w)  # (N,3) in the predicted camera frame
+    dq = torch.tensor([0.0, 0.0, 0.0, 1.0], device=base.device, requires_grad=True)
+    dt = torch.zeros(3, device=base.device, requires_grad=True)
+    opt = torch.optim.Adam([{"params": [dq], "lr": cfg.lr_rotation},
+                            {"params": [dt], "lr": cfg.lr_translation}])
+    best = (math.inf, dq.detach().clone(), dt.detach().clone())
+    since_best = 0
+    it = 0
+    for it in range(1, cfg.iterations + 1):
+        R = quat_to_rotmat_torch(dq)
+        out = render_snapshot(snap, base @ R.T + dt, intr)
+        loss = tracking_loss(out, view, cfg)
+        value = float(loss.detach())
+        if not math.isfinite(value):
+            break
+        # keep the pose that produced this loss (the parameters before the step)
+        if value < best[0] * (1.0 - cfg.early_stop_rel_tol):
+            since_best = 0
+        else:
+            since_best += 1
+        if value < best[0]:
+            best = (value, dq.detach().clone(), dt.detach().clone())
+        if cfg.early_stop and since_best >= cfg.early_stop_patience:
+            break
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    loss_best, q, t = best
+    with torch.no_grad():
+        R = quat_to_rotmat_torch(q).double().cpu().numpy()
+    delta = make_pose(R, t.double().cpu().numpy())  # predicted camera -> refined camera
+    w2c = delta @ invert_pose(init_c2w)
+    return invert_pose(w2c), loss_best, it
