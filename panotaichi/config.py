@@ -53,6 +53,7 @@ class TrackingConfig:
     early_stop: bool = True
     early_stop_patience: int = 10
     early_stop_rel_tol: float = 1e-4
+    use_gt_poses: bool = False  # mapping-only run on the dataset's poses (--gt-poses)
 
 
 @dataclass(frozen=True)
@@ -76,6 +77,8 @@ class MappingConfig:
     prune_opacity: float = 0.005
     prune_every: int = 20  # mapping iterations
     prune_max_radius_frac: float = 0.1  # of scene extent
+    scene_radius_depth_ratio: float = 3.0  # scene extent = max depth of frame 0 / this (SplaTAM)
+    seed: int = 0  # draws of the window view per mapping step, keyframe overlap samples
 
 
 @dataclass(frozen=True)
