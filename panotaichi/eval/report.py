@@ -171,7 +171,8 @@ def evaluate_run(run_dir: str | Path, scene_dir: str | Path, cfg_reader: ReaderC
     (with `per_class`, also "per_class": class name -> its IoU and PQ figures).
 
     Frames scored for labels and renders: those the run wrote, among every `eval_every`-th frame
-    of the (sliced) scene. The trajectory is scored over all its associated poses.
+    of the (sliced) scene; their number is "frames". The trajectory is scored over all its poses
+    that associate with a ground-truth pose ("ate_pairs").
     """
     run_dir, cfg = Path(run_dir), cfg_eval or EvalConfig()
     if cfg.eval_every < 1:
