@@ -16,6 +16,7 @@ from panotaichi.geometry import make_pose, write_tum_trajectory
 from panotaichi.io import open_scene
 from panotaichi.io.labels import PanopticWriter
 from panotaichi.types import Category, Segment
+from tests.conftest import require_shared
 
 W, H, N = 40, 32, 12
 FX = 40.0
@@ -169,3 +170,20 @@ def test_run_labels_with_unknown_class_name_the_file(scene_dir, tmp_path):
     w.close()
     with pytest.raises(InputError, match="frame000000.png.*not in the label set"):
         evaluate_run(tmp_path, scene_dir, progress=False)
+
+
+def test_real_replica_trajectory_scores_zero_against_itself(tmp_path):
+    office = require_shared("replica-office0-sample", "office0")
+    with open_scene(office) as scene:
+        frames = [scene.frame(i) for i in range(len(scene))]
+    write_tum_trajectory(tmp_path / "trajectory.txt", [f.timestamp for f in frames], [f.pose_gt for f in frames])
+    s = evaluate_run(tmp_path, office, progress=False)
+    assert s["ate_pairs"] == len(frames) and s["ate_rmse_cm"] < 1e-4 and s["ate_rmse_unaligned_cm"] < 1e-4
+
+
+def test_real_7scenes_pseudo_label_id_consistency():
+    kitchen = require_shared("7scenes-redkitchen", "panoptic_pred")
+    s = evaluate_labels(kitchen.parent, "pred", ReaderConfig(max_frames=14), EvalConfig(id_gap=10), progress=False)
+    # no label ground truth there: only the cross-view figures
+    assert set(s) == {"id_consistency", "id_consistency_any", "id_consistency_pairs", "id_gap", "frames"}
+    assert s["id_consistency_pairs"] == 4 and 50 < s["id_consistency_any"] <= s["id_consistency"] <= 100
