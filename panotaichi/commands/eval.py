@@ -21,7 +21,8 @@ RUN_DIR/panoptic/; PSNR, SSIM and depth L1 from RUN_DIR/renders/<frame>.png and
 
 With --labels-only there is no run: the scene's own pseudo-labels (SCENE_DIR/panoptic_pred/) are
 scored against SCENE_DIR/panoptic_gt/, so that a map's gain over its 2D input is one command.
-The scene is read at the size of the run's outputs unless --size/--scale says otherwise."""
+The scene is read at the size of the run's outputs unless --size/--scale says otherwise.
+Strict JSON has no infinity: the PSNR of identical images (inf) is written as null."""
 
 
 def add_parser(subparsers) -> None:
