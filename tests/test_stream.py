@@ -1,0 +1,141 @@
+"""`panotaichi stream` with the real SLAM core: Ctrl-C to a subprocess, resume, a failing stage,
+the MCAP and the evaluation, on a tiny synthetic scene with few iterations."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+
+import numpy as np
+import pytest
+import rerun_bindings
+
+from panotaichi.cli import main
+from panotaichi.geometry import read_tum_trajectory
+from panotaichi.pipeline.checkpoint import load_checkpoint
+from panotaichi.record.readback import RrdContents, rerun_cli, verify_rrd
+from panotaichi.record.rerun_recorder import IMG
+from tests.conftest import ROOT
+from tests.test_pipeline_fakes import tiny_scene
+
+FAST = ["--arch", "cpu", "--no-progress", "--set", "tracking.iterations=4", "--set", "mapping.iterations=4",
+        "--set", "mapping.window=2"]
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    return tiny_scene(tmp_path_factory.mktemp("scene") / "s", frames=14, size="40x30")
+
+
+def _frames_in(run_dir):
+    stamps, _ = read_tum_trajectory(run_dir / "trajectory.txt")
+    return len(stamps)
+
+
+def test_sigint_to_subprocess_then_resume(scene, tmp_path):
+    run_dir = tmp_path / "r"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([sys.executable, "-m", "panotaichi", "stream", str(scene), "--out", str(run_dir),
+                             "--no-panoptic", *FAST], stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
+    traj = run_dir / "trajectory.txt"
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if traj.is_file() and len(traj.read_text().splitlines()) >= 2:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, f"stream ended before the interrupt: {proc.stderr.read()[-2000:]}"
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    assert "interrupted" in err and "--resume" in err
+    k = _frames_in(run_dir)
+    assert 2 <= k < 14
+    assert rerun_bindings.check_for_rrd_footer(str(run_dir / "recording.rrd"))
+    assert sorted(RrdContents(run_dir / "recording.rrd").poses()) == list(range(k))
+    assert (run_dir / "checkpoint.pt").is_file() and (run_dir / "map.ply").is_file()
+    assert json.loads((run_dir / "metrics.json").read_text())["status"] == "interrupted"
+    _, before = read_tum_trajectory(run_dir / "trajectory.txt")
+
+    assert main(["stream", str(scene), "--resume", str(run_dir), *FAST]) == 0
+    stamps, poses = read_tum_trajectory(run_dir / "trajectory.txt")
+    assert np.array_equal(stamps, np.arange(14)) and np.allclose(poses[:k], before, atol=1e-9)
+    # The core went on from the checkpoint (its state holds the poses of frames 0.. k-1 too), not
+    # from a fresh map initialised at frame k.
+    assert sorted(load_checkpoint(run_dir)["core"]["poses"]) == list(range(14))
+    rrd = RrdContents(run_dir / "recording.rrd")
+    assert sorted(rrd.poses()) == list(range(14))
+    assert rrd.frames(f"{IMG}/render/rgb", "EncodedImage:blob") == set(range(14))
+    assert json.loads((run_dir / "metrics.json").read_text())["frames_this_session"] == 14 - k
+
+
+def test_failing_stage_exits_nonzero_with_outputs(scene, tmp_path, capsys):
+    run_dir = tmp_path / "r"
+    rc = main(["stream", str(scene), "--out", str(run_dir), "--max-frames", "6", "--set",
+               "pipeline.fail_at=tracking:3", *FAST])
+    err = capsys.readouterr().err
+    assert rc == 1 and "stage tracking failed at frame 3" in err and str(run_dir) in err
+    assert 1 <= _frames_in(run_dir) <= 3
+    ok, out = verify_rrd(run_dir / "recording.rrd")
+    assert ok, out
+    assert json.loads((run_dir / "metrics.json").read_text())["status"] == "failed"
+
+
+def test_mcap_and_eval(scene, tmp_path):
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    run_dir, bag = tmp_path / "r", tmp_path / "run.mcap"
+    n = 5
+    assert main(["stream", str(scene), "--out", str(run_dir), "--max-frames", str(n), "--mcap", str(bag),
+                 "--eval", "--eval-every", "2", "--sequential", *FAST]) == 0
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["status"] == "complete" and metrics["sequential"] is True
+    ev = metrics["eval"]
+    assert ev["frames"] == 3 and ev["ate_rmse_cm"] < 5.0 and ev["psnr"] > 10 and "pq" in ev
+    assert sorted(p.name for p in (run_dir / "renders").glob("*.png")) == sorted(
+        f"frame{i:06d}{ext}" for i in (0, 2, 4) for ext in (".png", ".depth.png"))
+    assert sorted(p.name for p in (run_dir / "panoptic").glob("*.png")) == [f"frame{i:06d}.png" for i in (0, 2, 4)]
+    assert (run_dir / "map.ply").is_file() and (run_dir / "config.toml").is_file()
+
+    with open(bag, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        counts, first = Counter(), {}
+        for schema, channel, message, proto in reader.iter_decoded_messages():
+            counts[channel.topic, schema.name] += 1
+            first.setdefault(channel.topic, proto)
+    assert counts == {(t, s): n for t, s in [
+        ("/camera/color", "foxglove.RawImage"), ("/camera/depth", "foxglove.RawImage"),
+        ("/camera/render", "foxglove.RawImage"), ("/camera/calibration", "foxglove.CameraCalibration"),
+        ("/camera/pose", "foxglove.PoseInFrame"), ("/tf", "foxglove.FrameTransform")]}
+    img = first["/camera/color"]
+    assert (img.width, img.height, img.encoding) == (40, 30, "rgb8")
+    import cv2
+
+    expect = cv2.imread(str(scene / "results" / "frame000000.jpg"))[..., ::-1]
+    got = np.frombuffer(img.data, np.uint8).reshape(30, 40, 3)
+    assert np.abs(got.astype(int) - expect).mean() < 1.0
+    _, poses = read_tum_trajectory(run_dir / "trajectory.txt")
+    p = first["/camera/pose"].pose.position
+    assert np.allclose([p.x, p.y, p.z], poses[0][:3, 3], atol=1e-6)
+    info = subprocess.run([*rerun_cli(), "mcap", "info", str(bag)], capture_output=True, text=True, timeout=60)
+    assert info.returncode == 0, info.stderr
+    assert "/camera/color" in info.stdout + info.stderr
+
+
+def test_help_explains_every_option(capsys):
+    with pytest.raises(SystemExit):
+        main(["stream", "--help"])
+    out = capsys.readouterr().out
+    for opt in ("--out", "--resume", "--gt-poses", "--no-panoptic", "--sequential", "--spawn", "--connect",
+                "--mcap", "--eval", "--eval-every", "--config", "--set", "--arch", "--max-frames", "--size"):
+        assert opt in out, opt
+
+
+def test_missing_scene_is_one_line_error(tmp_path, capsys):
+    assert main(["stream", str(tmp_path / "nope"), "--out", str(tmp_path / "r")]) == 2
+    assert "scene not found" in capsys.readouterr().err
