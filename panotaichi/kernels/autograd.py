@@ -11,7 +11,8 @@ import torch
 
 from panotaichi import backend
 from panotaichi.kernels.binning import bin_pairs
-from panotaichi.kernels.config import LAYERS, TILE, KernelConfig
+from panotaichi.kernels.config import (BSTATE, FSTATE, GDATA, GOUT, LAYERS, NEAR, NOT_STOPPED,
+                                       TILE, KernelConfig)
 from panotaichi.kernels.project import project_kernels
 from panotaichi.kernels.rasterize import raster_kernels
 from panotaichi.types import RenderOutput
@@ -19,67 +20,76 @@ from panotaichi.types import RenderOutput
 _DTYPES = {torch.float32: "f32", torch.float64: "f64"}
 
 
-def _forward_job(cfg: KernelConfig, means, radius, opacity, vals, k4, width, height):
-    """Project, bin, rasterize. Shapes: means (N,3); radius, opacity (L,N); vals (L,N,3)."""
+def project_and_bin(cfg: KernelConfig, means, radius, opacity, vals, k4, width, height):
+    """Stages 1-2. means (N,3); radius, opacity (L,N); vals (L,N,3); k4 = (fx, fy, cx, cy).
+
+    Returns (gdata (L,N,GDATA) records, tile_start (T+1,), pairs (P,)). Owner thread only.
+    """
     dev, dt = means.device, means.dtype
     n, n_layers = means.shape[0], radius.shape[0]
     tiles_x, tiles_y = -(-width // cfg.tile), -(-height // cfg.tile)
-    proj_f, _ = project_kernels(cfg)
-    uvz = torch.empty(n, 3, dtype=dt, device=dev)
-    r2d = torch.empty(n_layers, n, dtype=dt, device=dev)
-    cull = torch.empty(n_layers, n, dtype=dt, device=dev)
+    # Every record is written by the kernel: empty, not zeros (zeroing cost 2 ms at 76.8k).
+    gdata = torch.empty(n_layers, n, GDATA, dtype=dt, device=dev)
     rect = torch.empty(n, 4, dtype=torch.int32, device=dev)
     tile_counts = torch.zeros(tiles_x * tiles_y, dtype=torch.int32, device=dev)
     if n:
-        proj_f(means, radius, opacity, *k4, width, height, tiles_x, uvz, r2d, cull, rect,
-               tile_counts)
-    tile_start, pairs = bin_pairs(cfg, rect, uvz[:, 2], tile_counts, tiles_x)
-    out_vals = torch.zeros(n_layers, height, width, 3, dtype=dt, device=dev)
-    out_depth = torch.zeros(height if cfg.color else 1, width if cfg.color else 1, dtype=dt,
-                            device=dev)
-    out_alpha = torch.zeros(n_layers, height, width, dtype=dt, device=dev)
-    t_final = torch.ones(n_layers, height, width, dtype=dt, device=dev)
-    last = torch.zeros(n_layers, height, width, dtype=torch.int32, device=dev)
-    raster_f, _ = raster_kernels(cfg)
-    raster_f(tile_start, pairs, uvz, r2d, cull, opacity, vals, width, height, tiles_x,
-             out_vals, out_depth, out_alpha, t_final, last)
-    saved = (uvz, r2d, cull, tile_start, pairs, t_final, last)
-    return out_vals, out_depth, out_alpha, saved
+        project_kernels(cfg)[0](means, radius, opacity, vals, *k4, width, height, tiles_x, gdata,
+                                rect, tile_counts)
+        if int(tile_counts.max()) >= NOT_STOPPED:  # "last" is stored as an exact float
+            raise ValueError(f"more than {int(NOT_STOPPED)} Gaussians in one tile")
+    tile_start, pairs = bin_pairs(cfg, rect, means[:, 2], tile_counts, tiles_x)
+    return gdata, tile_start, pairs
 
 
-def _backward_job(cfg: KernelConfig, means, radius, opacity, vals, k4, width, height, saved,
-                  g_vals, g_depth, g_alpha):
-    """Gradients in screen space, then through the projection. Returns per-Gaussian grads."""
-    uvz, r2d, cull, tile_start, pairs, t_final, last = saved
-    dev, dt = means.device, means.dtype
-    n = means.shape[0]
-    tiles_x = -(-width // cfg.tile)
-    g_uvz = torch.zeros(n, 3, dtype=dt, device=dev)
-    g_r2d = torch.zeros_like(radius)
-    g_opac = torch.zeros_like(opacity)
-    g_v = torch.zeros_like(vals)
-    _, raster_b = raster_kernels(cfg)
-    raster_b(tile_start, pairs, uvz, r2d, cull, opacity, vals, width, height, tiles_x,
-             t_final, last, g_vals, g_depth, g_alpha, torch.empty_like(t_final),
-             torch.empty_like(t_final), g_uvz, g_r2d, g_opac, g_v)
-    g_means = torch.zeros(n, 3, dtype=dt, device=dev)
+def _forward_job(cfg: KernelConfig, means, radius, opacity, vals, k4, width, height):
+    """Stages 1-3. Returns (state (L,H,W,FSTATE), saved for backward)."""
+    gdata, tile_start, pairs = project_and_bin(cfg, means, radius, opacity, vals, k4, width,
+                                               height)
+    state = torch.zeros(radius.shape[0], height, width, FSTATE, dtype=means.dtype,
+                        device=means.device)
+    state[..., 0] = 1.0
+    state[..., 6] = NOT_STOPPED
+    raster_kernels(cfg)[0](tile_start, pairs, gdata, width, height, -(-width // cfg.tile), state)
+    return state, (gdata, tile_start, pairs)
+
+
+def _backward_job(cfg: KernelConfig, means, radius, k4, width, height, saved, state, g_vals,
+                  g_depth, g_alpha):
+    """Stage 4 then the projection's backward. g_vals (L,H,W,3), g_depth (H,W) or None,
+    g_alpha (L,H,W). Returns (g_means (N,3), g_radius (L,N), g_out (L,N,GOUT))."""
+    gdata, tile_start, pairs = saved
+    bstate = torch.zeros(*state.shape[:3], BSTATE, dtype=means.dtype, device=means.device)
+    bstate[..., 0] = state[..., 0]
+    bstate[..., 2:5] = g_vals
+    bstate[..., 5] = g_alpha
+    if g_depth is not None:
+        bstate[0, ..., 6] = g_depth
+    bstate[..., 7] = state[..., 6]
+    g_out = torch.zeros(radius.shape[0], means.shape[0], GOUT, dtype=means.dtype,
+                        device=means.device)
+    raster_kernels(cfg)[1](tile_start, pairs, gdata, width, height, -(-width // cfg.tile), bstate,
+                           g_out)
+    g_means = torch.zeros_like(means)
     g_radius = torch.zeros_like(radius)
-    if n:
-        project_kernels(cfg)[1](means, radius, k4[0], k4[1], g_uvz, g_r2d, g_means, g_radius)
-    return g_means, g_radius, g_opac, g_v, g_uvz, g_r2d
+    if means.shape[0]:
+        project_kernels(cfg)[1](means, radius, k4[0], k4[1], g_out, g_means, g_radius)
+    return g_means, g_radius, g_out
 
 
-def _k_grad(means, radius, g_uvz, g_r2d):
-    """(3,3) dL/dK from the screen-space gradients (u = fx x/z + cx, r2d = (fx+fy)/2 r/z)."""
+def _k_grad(means, radius, g_out):
+    """(3,3) dL/dK from the screen-space gradients (u = fx x/z + cx, r2d = (fx+fy)/2 r/z).
+
+    means (N,3); radius (L,N); g_out (L,N,GOUT)."""
     z = means[:, 2]
-    ok = z > 0.01
+    ok = z > NEAR
     iz = torch.where(ok, 1.0 / torch.where(ok, z, torch.ones_like(z)), torch.zeros_like(z))
-    gr = (g_r2d * radius * iz).sum() * 0.5
+    gu, gv = g_out[..., 0].sum(0), g_out[..., 1].sum(0)
+    gr = (g_out[..., 3] * radius * iz).sum() * 0.5
     gk = torch.zeros(3, 3, dtype=means.dtype, device=means.device)
-    gk[0, 0] = (g_uvz[:, 0] * means[:, 0] * iz).sum() + gr
-    gk[1, 1] = (g_uvz[:, 1] * means[:, 1] * iz).sum() + gr
-    gk[0, 2] = g_uvz[:, 0].sum()
-    gk[1, 2] = g_uvz[:, 1].sum()
+    gk[0, 0] = (gu * means[:, 0] * iz).sum() + gr
+    gk[1, 1] = (gv * means[:, 1] * iz).sum() + gr
+    gk[0, 2] = gu.sum()
+    gk[1, 2] = gv.sum()
     return gk
 
 
@@ -99,31 +109,29 @@ class _Render(torch.autograd.Function):
             return torch.stack([lay[i].detach().to(dt) for lay in layers]).contiguous()
 
         means_d, vals_l, radius_l, opac_l = means.detach().contiguous(), stack(0), stack(1), stack(2)
-        out_vals, out_depth, out_alpha, saved = backend.launch(
-            _forward_job, cfg, means_d, radius_l, opac_l, vals_l, k4, width, height)
+        state, saved = backend.launch(_forward_job, cfg, means_d, radius_l, opac_l, vals_l, k4,
+                                      width, height)
         ctx.cfg, ctx.k4, ctx.size, ctx.saved = cfg, k4, (width, height), saved
         ctx.dtypes = [None if t is None else t.dtype
                       for t in (means, rgb, radius, opacity, sem, sem_radius, sem_opacity, K)]
-        ctx.save_for_backward(means_d, radius_l, opac_l, vals_l)
+        ctx.save_for_backward(means_d, radius_l, state)
         outs = []
         for l in range(len(layers)):
-            outs += [out_vals[l], out_alpha[l]]
+            outs += [state[l, ..., 1:4].contiguous(), state[l, ..., 4].contiguous()]
         if cfg.color:
-            outs.insert(1, out_depth)
+            outs.insert(1, state[0, ..., 5].contiguous())
         return tuple(outs)
 
     @staticmethod
     def backward(ctx, *grads):
         cfg = ctx.cfg
-        means, radius_l, opac_l, vals_l = ctx.saved_tensors
-        grads = [g.to(means.dtype).contiguous() for g in grads]
-        g_depth = grads.pop(1) if cfg.color else torch.zeros(1, 1, dtype=means.dtype,
-                                                             device=means.device)
-        g_vals = torch.stack(grads[0::2]).contiguous()
-        g_alpha = torch.stack(grads[1::2]).contiguous()
-        g_means, g_radius, g_opac, g_v, g_uvz, g_r2d = backend.launch(
-            _backward_job, cfg, means, radius_l, opac_l, vals_l, ctx.k4, *ctx.size, ctx.saved,
-            g_vals, g_depth, g_alpha)
+        means, radius_l, state = ctx.saved_tensors
+        grads = [g.to(means.dtype) for g in grads]
+        g_depth = grads.pop(1) if cfg.color else None
+        g_means, g_radius, g_out = backend.launch(
+            _backward_job, cfg, means, radius_l, ctx.k4, *ctx.size, ctx.saved, state,
+            torch.stack(grads[0::2]), g_depth, torch.stack(grads[1::2]))
+        g_v, g_opac = g_out[..., 5:8], g_out[..., 4]
         res = [None] * 8  # means, rgb, radius, opacity, sem, sem_radius, sem_opacity, K
         res[0] = g_means
         if cfg.color:
@@ -132,10 +140,32 @@ class _Render(torch.autograd.Function):
             res[4:7] = [g_v[-1], g_radius[-1], g_opac[-1]]
         need = ctx.needs_input_grad[3:]
         if need[7]:
-            res[7] = _k_grad(means, radius_l, g_uvz, g_r2d)
+            res[7] = _k_grad(means, radius_l, g_out)
         res = [r.to(d) if (r is not None and n) else None
                for r, d, n in zip(res, ctx.dtypes, need)]
         return (None, None, None, *res)
+
+
+def _check(means_cam, per_gaussian: dict, K, width, height, tile) -> None:
+    """ValueError/TypeError naming the argument whose shape or dtype does not fit."""
+    if not (isinstance(means_cam, torch.Tensor) and means_cam.dim() == 2
+            and means_cam.shape[1] == 3):
+        raise ValueError(f"means_cam must be a (N,3) tensor, not {getattr(means_cam, 'shape', means_cam)}")
+    if means_cam.dtype not in _DTYPES:
+        raise TypeError(f"means_cam must be float32 or float64, not {means_cam.dtype}")
+    n = means_cam.shape[0]
+    for name, (t, cols, used) in per_gaussian.items():
+        if not used:
+            continue
+        want = (n, cols) if cols else (n,)
+        if not isinstance(t, torch.Tensor) or tuple(t.shape) != want:
+            raise ValueError(f"{name} must have shape {want}, not {getattr(t, 'shape', t)}")
+    if not isinstance(K, torch.Tensor) or tuple(K.shape) != (3, 3):
+        raise ValueError(f"K must be a (3,3) tensor, not {getattr(K, 'shape', K)}")
+    if int(width) < 1 or int(height) < 1:
+        raise ValueError(f"image size must be at least 1x1, not {width}x{height}")
+    if not 1 <= int(tile) <= 32:  # tile*tile threads form one GPU block (at most 1024)
+        raise ValueError(f"tile must be in 1..32, not {tile}")
 
 
 def render(means_cam, rgb, radius, opacity, sem, sem_radius, sem_opacity, K, width, height, *,
@@ -153,9 +183,11 @@ def render(means_cam, rgb, radius, opacity, sem, sem_radius, sem_opacity, K, wid
     """
     if layers not in LAYERS:
         raise ValueError(f"layers must be one of {LAYERS}, not {layers!r}")
-    if means_cam.dtype not in _DTYPES:
-        raise TypeError(f"means_cam must be float32 or float64, not {means_cam.dtype}")
     color, semantic = layers in ("both", "color"), layers in ("both", "semantic")
+    _check(means_cam, {"rgb": (rgb, 3, color), "radius": (radius, 0, color),
+                       "opacity": (opacity, 0, color), "sem": (sem, 3, semantic),
+                       "sem_radius": (sem_radius, 0, semantic),
+                       "sem_opacity": (sem_opacity, 0, semantic)}, K, width, height, tile)
     if pixel_threads is None:
         pixel_threads = backend.info().arch != "cpu"
     need_app = any(t is not None and t.requires_grad

@@ -23,37 +23,38 @@ from panotaichi.kernels.config import KernelConfig
 def binning_kernels():
     """(scatter_serial, emit_keys) kernels; integers only, so one compiled pair serves all."""
     iarr1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
-    iarr2 = ti.types.ndarray(dtype=ti.i32, ndim=2)
+    ivec4 = ti.types.ndarray(dtype=ti.types.vector(4, ti.i32), ndim=1)  # one access per rect
     larr1 = ti.types.ndarray(dtype=ti.i64, ndim=1)
 
     @ti.kernel
     def scatter_serial(order: iarr1,  # (M,) visible Gaussians front to back
-                       rect: iarr2,  # (N,4) tile rectangles
+                       rect: ivec4,  # (N,4) tile rectangles
                        tiles_x: ti.i32,
                        cursor: iarr1,  # in/out (T,) next free slot per tile (starts = offsets)
                        pairs: iarr1):  # out (P,) Gaussian id per pair, sorted by (tile, depth)
         ti.loop_config(serialize=True)
         for j in range(order.shape[0]):
-            g = order[j]
-            for ty in range(rect[g, 1], rect[g, 3]):
-                for tx in range(rect[g, 0], rect[g, 2]):
+            rc = rect[order[j]]
+            for ty in range(rc[1], rc[3]):
+                for tx in range(rc[0], rc[2]):
                     t = ty * tiles_x + tx
-                    pairs[cursor[t]] = g
+                    pairs[cursor[t]] = order[j]
                     cursor[t] += 1
 
     @ti.kernel
     def emit_keys(order: iarr1,  # (M,) visible Gaussians front to back
                   offsets: iarr1,  # (M,) exclusive prefix sum of their tile counts
-                  rect: iarr2,  # (N,4)
+                  rect: ivec4,  # (N,4)
                   tiles_x: ti.i32,
                   keys: larr1,  # out (P,) tile * M + depth rank
                   ids: iarr1):  # out (P,) Gaussian id
         m = order.shape[0]
         for j in range(m):
             g = order[j]
+            rc = rect[g]
             k = offsets[j]
-            for ty in range(rect[g, 1], rect[g, 3]):
-                for tx in range(rect[g, 0], rect[g, 2]):
+            for ty in range(rc[1], rc[3]):
+                for tx in range(rc[0], rc[2]):
                     keys[k] = ti.cast(ty * tiles_x + tx, ti.i64) * m + j
                     ids[k] = g
                     k += 1

@@ -18,6 +18,19 @@ LOG_255 = math.log(255.0)  # culling radius r2d*sqrt(2*ln(255*o)) = r2d*sqrt(2*(
 # sqrt/exp never drops a pixel whose alpha is >= ALPHA_MIN; the kernels still test alpha exactly.
 CULL_MARGIN = 1e-4
 CULL_PAD = 1e-3
+# Below this screen radius (pixels) the CPU kernels evaluate exp per pixel instead of the
+# separable recurrence (rasterize._box): its ratio factor grows like exp(3.4 / r) and must stay
+# far from float32 overflow (exp(88)); at 0.25 it is at most exp(14).
+RECUR_MIN_R = 0.25
+
+# Packed records (vector ndarrays; the last axis of the torch tensors):
+GDATA = 9  # per layer and Gaussian: u, v, z, r2d, cull, opacity, value0..2
+GOUT = 8  # per layer and Gaussian, screen-space grads: du, dv, dz, dr2d, dopacity, dvalue0..2
+FSTATE = 7  # per layer and pixel, forward: T, value0..2, alpha, depth, last
+BSTATE = 8  # per layer and pixel, backward: T, suffix, dvalue0..2, dalpha, ddepth, last
+# "last" is the tile-local index of the Gaussian a pixel stopped before, stored as a float (exact
+# below 2^24); NOT_STOPPED marks a pixel that never stopped. Tiles may hold fewer pairs than this.
+NOT_STOPPED = float(2**24)
 
 TILE = 16  # tile side in pixels: 256 threads per GPU block, a 1 KiB float plane per CPU tile
 LAYERS = ("both", "color", "semantic")

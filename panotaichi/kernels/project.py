@@ -2,7 +2,8 @@
 
 Layer slots: the rendered layers are stacked on a leading axis L (1 or 2): slot 0 is the colour
 layer when it is rendered, the last slot the semantic layer when it is rendered. Both layers share
-the centre (u, v, z); each has its own screen radius, opacity and exact culling radius.
+the centre (u, v, z); each has its own screen radius, opacity, values and exact culling radius,
+all packed into one record per layer and Gaussian for the rasterizer.
 """
 
 
@@ -10,8 +11,8 @@ import functools
 
 import taichi as ti
 
-from panotaichi.kernels.config import (ALPHA_MIN, CULL_MARGIN, CULL_PAD, LOG_255, NEAR,
-                                       KernelConfig)
+from panotaichi.kernels.config import (ALPHA_MIN, CULL_MARGIN, CULL_PAD, GDATA, GOUT, LOG_255,
+                                       NEAR, KernelConfig)
 
 
 def real_type(cfg: KernelConfig):
@@ -22,10 +23,14 @@ def real_type(cfg: KernelConfig):
 def project_kernels(cfg: KernelConfig):
     """(forward, backward) projection kernels compiled for `cfg`."""
     real = real_type(cfg)
-    arr1 = ti.types.ndarray(dtype=real, ndim=1)
     arr2 = ti.types.ndarray(dtype=real, ndim=2)
+    arr3 = ti.types.ndarray(dtype=real, ndim=3)
+    # Per-Gaussian records are vectors: one ndarray access per record instead of one per scalar
+    # (each scalar ndarray access re-derives its address; measured 10x slower in inner loops).
+    gvec = ti.types.ndarray(dtype=ti.types.vector(GDATA, real), ndim=2)
+    ovec = ti.types.ndarray(dtype=ti.types.vector(GOUT, real), ndim=2)
     iarr1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
-    iarr2 = ti.types.ndarray(dtype=ti.i32, ndim=2)
+    ivec4 = ti.types.ndarray(dtype=ti.types.vector(4, ti.i32), ndim=1)
     n_layers = int(cfg.color) + int(cfg.semantic)
     tile = cfg.tile
 
@@ -33,32 +38,28 @@ def project_kernels(cfg: KernelConfig):
     def forward(means: arr2,  # (N,3) camera-frame centres
                 radius: arr2,  # (L,N) world radii per layer
                 opacity: arr2,  # (L,N) opacities per layer
+                vals: arr3,  # (L,N,3) rgb / sem per layer
                 fx: real, fy: real, cx: real, cy: real, width: ti.i32, height: ti.i32,
                 tiles_x: ti.i32,
-                uvz: arr2,  # out (N,3) screen centre and depth
-                r2d: arr2,  # out (L,N) screen radius per layer
-                cull: arr2,  # out (L,N) exact culling radius per layer (0 = layer invisible)
-                rect: iarr2,  # out (N,4) tile rectangle tx0, ty0, tx1, ty1 (exclusive ends)
+                gdata: gvec,  # out (L,N) records u, v, z, r2d, cull, o, c0, c1, c2
+                rect: ivec4,  # out (N,4) tile rectangle tx0, ty0, tx1, ty1 (exclusive ends)
                 tile_counts: iarr1):  # in/out (T,) zeroed: Gaussians per tile (histogram)
         f = 0.5 * (fx + fy)
         for i in range(means.shape[0]):
             z = means[i, 2]
             u = fx * means[i, 0] / z + cx
             v = fy * means[i, 1] / z + cy
-            uvz[i, 0] = u
-            uvz[i, 1] = v
-            uvz[i, 2] = z
             reach = ti.cast(0.0, real)
             for l in ti.static(range(n_layers)):
                 rs = f * radius[l, i] / z
-                r2d[l, i] = rs
                 o = opacity[l, i]
                 c = ti.cast(0.0, real)
                 # alpha = min(0.99, o e^{-d^2/2r^2}) >= 1/255  <=>  d^2 <= 2 r^2 ln(255 o).
                 if z > NEAR and o >= ALPHA_MIN and rs > 0:
                     lg = ti.log(o) + LOG_255
                     c = rs * ti.sqrt(2.0 * ti.max(lg, 0.0)) * (1.0 + CULL_MARGIN) + CULL_PAD
-                cull[l, i] = c
+                gdata[l, i] = ti.Vector([u, v, z, rs, c, o, vals[l, i, 0], vals[l, i, 1],
+                                         vals[l, i, 2]], dt=real)
                 reach = ti.max(reach, c)
             tx0, ty0, tx1, ty1 = 0, 0, 0, 0
             if reach > 0:
@@ -72,10 +73,7 @@ def project_kernels(cfg: KernelConfig):
                 if c0 <= c1 and r0 <= r1:
                     tx0, tx1 = c0 // tile, c1 // tile + 1
                     ty0, ty1 = r0 // tile, r1 // tile + 1
-            rect[i, 0] = tx0
-            rect[i, 1] = ty0
-            rect[i, 2] = tx1
-            rect[i, 3] = ty1
+            rect[i] = ti.Vector([tx0, ty0, tx1, ty1])
             for ty in range(ty0, ty1):
                 for tx in range(tx0, tx1):
                     ti.atomic_add(tile_counts[ty * tiles_x + tx], 1)
@@ -84,8 +82,7 @@ def project_kernels(cfg: KernelConfig):
     def backward(means: arr2,  # (N,3)
                  radius: arr2,  # (L,N)
                  fx: real, fy: real,
-                 g_uvz: arr2,  # (N,3) dL/du, dL/dv, dL/dz through the depth output
-                 g_r2d: arr2,  # (L,N) dL/dr2d
+                 g_out: ovec,  # (L,N) screen-space grads du, dv, dz, dr2d, do, dc0, dc1, dc2
                  g_means: arr2,  # out (N,3)
                  g_radius: arr2):  # out (L,N)
         f = 0.5 * (fx + fy)
@@ -93,11 +90,14 @@ def project_kernels(cfg: KernelConfig):
             z = means[i, 2]
             if z > NEAR:  # culled Gaussians have zero gradients; skip their 1/z
                 iz = 1.0 / z
-                gu, gv = g_uvz[i, 0], g_uvz[i, 1]
-                gz = g_uvz[i, 2] - (gu * fx * means[i, 0] + gv * fy * means[i, 1]) * iz * iz
+                gu, gv, gz = ti.cast(0.0, real), ti.cast(0.0, real), ti.cast(0.0, real)
                 for l in ti.static(range(n_layers)):
-                    g_radius[l, i] = g_r2d[l, i] * f * iz
-                    gz -= g_r2d[l, i] * f * radius[l, i] * iz * iz
+                    gl = g_out[l, i]
+                    gu += gl[0]
+                    gv += gl[1]
+                    gz += gl[2] - gl[3] * f * radius[l, i] * iz * iz
+                    g_radius[l, i] = gl[3] * f * iz
+                gz -= (gu * fx * means[i, 0] + gv * fy * means[i, 1]) * iz * iz
                 g_means[i, 0] = gu * fx * iz
                 g_means[i, 1] = gv * fy * iz
                 g_means[i, 2] = gz

@@ -2,25 +2,27 @@
 
 Two paths from one source, chosen by `ti.static(cfg.gpu)`:
 - CPU (Taichi's outermost loop is the only parallel one): one task per tile that walks the tile's
-  Gaussians front to back and touches only the pixels inside each one's exact culling disc. A
-  per-pixel loop over the whole list evaluates ~14x more exponentials than contribute for the
-  one-pixel Gaussians of a SLAM map. Backward walks back to front, sums each Gaussian's gradients
-  over the tile's pixels locally and does one atomic add per Gaussian and tile.
-- GPU: one thread per pixel, one block per tile, each thread walks its tile's list (front to back
+  Gaussians front to back and touches only the pixels inside each one's culling box, with the
+  Gaussian evaluated by a separable recurrence (`_box`). A per-pixel loop over the whole list
+  evaluates ~14x more exponentials than contribute for the one-pixel Gaussians of a SLAM map.
+  Backward walks back to front, sums each Gaussian's gradients over the tile's pixels locally and
+  does one atomic add per Gaussian and tile.
+- GPU: one thread per pixel, one block per tile; each thread walks its tile's list (front to back
   with early exit; backward back to front from its last contributor) with atomics per pair.
   Compile-clean by construction; it also runs on the CPU backend, which is how the tests check it.
 
-Layer slots l in range(L): see project.py. Slot 0 of the colour layer also renders depth.
-Per-pixel state kept for backward: t_final (T after the last contributor) and last (index into
-`pairs` of the Gaussian the pixel stopped before, or the tile's end).
+Per-pixel state is one vector per layer and pixel (config.FSTATE / BSTATE): a vector ndarray
+element costs one address computation, where each scalar access costs its own (10x in the
+inner loop, measured). Layer slots: see project.py. Both paths test alpha >= 1/255 exactly; the
+culling box only bounds where to look.
 """
-
 
 import functools
 
 import taichi as ti
 
-from panotaichi.kernels.config import ALPHA_MAX, ALPHA_MIN, T_MIN, KernelConfig
+from panotaichi.kernels.config import (ALPHA_MAX, ALPHA_MIN, BSTATE, FSTATE, GDATA, GOUT,
+                                       RECUR_MIN_R, T_MIN, KernelConfig)
 from panotaichi.kernels.project import real_type
 
 
@@ -32,247 +34,200 @@ def _row_span(lo, hi, c, reach):
     return ti.max(a, lo), ti.min(b, hi - 1)
 
 
+@ti.func
+def _box(x0, x1, y0, y1, u, v, reach, r):
+    """The pixels of tile [x0,x1)x[y0,y1) within `reach` of (u, v), and the Gaussian on them.
+
+    exp(-((px-u)^2 + (py-v)^2) inv) = ex(px) * ey(py), and along a row ex(px+1) = ex(px) * qx,
+    qx(px+1) = qx(px) * m with qx = exp(-(2(px-u)+1) inv), m = exp(-2 inv) (the same in y): five
+    exponentials per Gaussian and tile instead of one per pixel, the rest multiplications. The
+    factors are exact up to rounding (<= 16 steps per tile); qx grows like exp(reach/r^2), which
+    would overflow for sub-pixel r, so below RECUR_MIN_R the kernels take the direct exponential
+    (such Gaussians cover a pixel or two anyway).
+    Returns inv = 1/(2 r^2), recur, rx0, rx1, ry0, ry1 (inclusive), ex0, qx0, ey0, qy0, m.
+    """
+    inv = 0.5 / (r * r)
+    rx0, rx1 = _row_span(x0, x1, u, reach)
+    ry0, ry1 = _row_span(y0, y1, v, reach)
+    recur = r >= RECUR_MIN_R
+    ex0, qx0, ey0, qy0, m = inv * 0.0, inv * 0.0, inv * 0.0, inv * 0.0, inv * 0.0
+    if recur:
+        dx, dy = rx0 - u, ry0 - v
+        ex0, qx0 = ti.exp(-dx * dx * inv), ti.exp(-(2.0 * dx + 1.0) * inv)
+        ey0, qy0 = ti.exp(-dy * dy * inv), ti.exp(-(2.0 * dy + 1.0) * inv)
+        m = ti.exp(-2.0 * inv)
+    return inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey0, qy0, m
+
+
 @functools.lru_cache(maxsize=None)
 def raster_kernels(cfg: KernelConfig):
     """(forward, backward) rasterization kernels compiled for `cfg`."""
     real = real_type(cfg)
-    arr1 = ti.types.ndarray(dtype=real, ndim=1)
-    arr2 = ti.types.ndarray(dtype=real, ndim=2)
-    arr3 = ti.types.ndarray(dtype=real, ndim=3)
-    arr4 = ti.types.ndarray(dtype=real, ndim=4)
+    gvec = ti.types.ndarray(dtype=ti.types.vector(GDATA, real), ndim=2)
+    ovec = ti.types.ndarray(dtype=ti.types.vector(GOUT, real), ndim=2)
+    fvec = ti.types.ndarray(dtype=ti.types.vector(FSTATE, real), ndim=3)
+    bvec = ti.types.ndarray(dtype=ti.types.vector(BSTATE, real), ndim=3)
     iarr1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
-    iarr3 = ti.types.ndarray(dtype=ti.i32, ndim=3)
     n_layers = int(cfg.color) + int(cfg.semantic)
-    has_depth = cfg.color  # slot 0 is the colour layer exactly when it is rendered
     tile, gpu, appearance = cfg.tile, cfg.gpu, cfg.grad_appearance
     block = tile * tile
 
     @ti.func
-    def alpha_at(dx, dy, inv, o):
-        """(e, o*e, alpha) of a pair: e = exp(-d^2 inv), inv = 1/(2 r2d^2)."""
-        e = ti.exp(-(dx * dx + dy * dy) * inv)
-        return e, o * e, ti.min(ALPHA_MAX, o * e)
+    def pixel_of(idx, tiles_x):
+        """GPU path: thread idx -> (tile, px, py); each block of tile*tile threads is one tile."""
+        t, j = idx // block, idx % block
+        return t, (t % tiles_x) * tile + j % tile, (t // tiles_x) * tile + j // tile
 
     @ti.kernel
     def forward(tile_start: iarr1,  # (T+1,) pair range of each tile
                 pairs: iarr1,  # (P,) Gaussian ids sorted by (tile, depth)
-                uvz: arr2,  # (N,3)
-                r2d: arr2,  # (L,N)
-                cull: arr2,  # (L,N)
-                opac: arr2,  # (L,N)
-                vals: arr3,  # (L,N,3) rgb / sem
+                gdata: gvec,  # (L,N) records from project
                 width: ti.i32, height: ti.i32, tiles_x: ti.i32,
-                out_vals: arr4,  # out (L,H,W,3) zeroed
-                out_depth: arr2,  # out (H,W) zeroed (colour layer only)
-                out_alpha: arr3,  # out (L,H,W) zeroed
-                t_final: arr3,  # out (L,H,W)
-                last: iarr3):  # out (L,H,W) i32
+                state: fvec):  # in/out (L,H,W): T=1, sums 0, last=NOT_STOPPED on entry
         if ti.static(not gpu):
             for t in range(tile_start.shape[0] - 1):
                 x0, y0 = (t % tiles_x) * tile, (t // tiles_x) * tile
                 x1, y1 = ti.min(x0 + tile, width), ti.min(y0 + tile, height)
-                start, end = tile_start[t], tile_start[t + 1]
-                for l in ti.static(range(n_layers)):
-                    for py, px in ti.ndrange((y0, y1), (x0, x1)):
-                        t_final[l, py, px] = 1.0
-                        last[l, py, px] = end
-                for k in range(start, end):
+                start = tile_start[t]
+                for k in range(start, tile_start[t + 1]):
                     g = pairs[k]
-                    u, v, z = uvz[g, 0], uvz[g, 1], uvz[g, 2]
+                    kl = ti.cast(k - start, real)
                     for l in ti.static(range(n_layers)):
-                        reach = cull[l, g]
-                        if reach > 0:
-                            inv = 0.5 / (r2d[l, g] * r2d[l, g])
-                            o = opac[l, g]
-                            ry0, ry1 = _row_span(y0, y1, v, reach)
+                        gd = gdata[l, g]
+                        if gd[4] > 0:
+                            u, v, o = gd[0], gd[1], gd[5]
+                            add = ti.Vector([0.0, gd[6], gd[7], gd[8], 1.0, gd[2], 0.0], dt=real)
+                            inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey, qy, m = _box(
+                                x0, x1, y0, y1, u, v, gd[4], gd[3])
                             for py in range(ry0, ry1 + 1):
-                                dy = py - v
-                                rem = reach * reach - dy * dy
-                                if rem >= 0:
-                                    rx0, rx1 = _row_span(x0, x1, u, ti.sqrt(rem))
-                                    for px in range(rx0, rx1 + 1):
-                                        if k < last[l, py, px]:
-                                            _, _, a = alpha_at(px - u, dy, inv, o)
-                                            if a >= ALPHA_MIN:
-                                                tt = t_final[l, py, px]
-                                                tn = tt * (1.0 - a)
-                                                if tn < T_MIN:
-                                                    last[l, py, px] = k
-                                                else:
-                                                    w = a * tt
-                                                    for c in ti.static(range(3)):
-                                                        out_vals[l, py, px, c] += vals[l, g, c] * w
-                                                    if ti.static(l == 0 and has_depth):
-                                                        out_depth[py, px] += z * w
-                                                    out_alpha[l, py, px] += w
-                                                    t_final[l, py, px] = tn
+                                ex, qx = ex0, qx0
+                                for px in range(rx0, rx1 + 1):
+                                    e = ex * ey
+                                    if not recur:
+                                        e = ti.exp(-((px - u) ** 2 + (py - v) ** 2) * inv)
+                                    ex, qx = ex * qx, qx * m
+                                    a = ti.min(ALPHA_MAX, o * e)
+                                    if a >= ALPHA_MIN:
+                                        st = state[l, py, px]
+                                        if kl < st[6]:
+                                            tn = st[0] * (1.0 - a)
+                                            if tn < T_MIN:
+                                                st[6] = kl
+                                            else:
+                                                st += (a * st[0]) * add
+                                                st[0] = tn
+                                            state[l, py, px] = st
+                                ey, qy = ey * qy, qy * m
         else:
             ti.loop_config(block_dim=block)
             for idx in range((tile_start.shape[0] - 1) * block):
-                t, j = idx // block, idx % block
-                px = (t % tiles_x) * tile + j % tile
-                py = (t // tiles_x) * tile + j // tile
+                t, px, py = pixel_of(idx, tiles_x)
                 if px < width and py < height:
-                    start, end = tile_start[t], tile_start[t + 1]
+                    start = tile_start[t]
                     for l in ti.static(range(n_layers)):
-                        tt = ti.cast(1.0, real)
-                        acc = ti.Vector([0.0, 0.0, 0.0], dt=real)
-                        acc_d, acc_a = ti.cast(0.0, real), ti.cast(0.0, real)
-                        stop = end
-                        for k in range(start, end):
-                            g = pairs[k]
-                            if cull[l, g] > 0:
-                                inv = 0.5 / (r2d[l, g] * r2d[l, g])
-                                _, _, a = alpha_at(px - uvz[g, 0], py - uvz[g, 1], inv,
-                                                   opac[l, g])
+                        st = state[l, py, px]
+                        for k in range(start, tile_start[t + 1]):
+                            gd = gdata[l, pairs[k]]
+                            if gd[4] > 0:
+                                inv = 0.5 / (gd[3] * gd[3])
+                                a = ti.min(ALPHA_MAX, gd[5] * ti.exp(
+                                    -((px - gd[0]) ** 2 + (py - gd[1]) ** 2) * inv))
                                 if a >= ALPHA_MIN:
-                                    tn = tt * (1.0 - a)
+                                    tn = st[0] * (1.0 - a)
                                     if tn < T_MIN:
-                                        stop = k
+                                        st[6] = ti.cast(k - start, real)
                                         break
-                                    w = a * tt
-                                    for c in ti.static(range(3)):
-                                        acc[c] += vals[l, g, c] * w
-                                    acc_d += uvz[g, 2] * w
-                                    acc_a += w
-                                    tt = tn
-                        for c in ti.static(range(3)):
-                            out_vals[l, py, px, c] = acc[c]
-                        if ti.static(l == 0 and has_depth):
-                            out_depth[py, px] = acc_d
-                        out_alpha[l, py, px] = acc_a
-                        t_final[l, py, px] = tt
-                        last[l, py, px] = stop
+                                    st += (a * st[0]) * ti.Vector(
+                                        [0.0, gd[6], gd[7], gd[8], 1.0, gd[2], 0.0], dt=real)
+                                    st[0] = tn
+                        state[l, py, px] = st
+
+    @ti.func
+    def pair_grad(bs, gd, e, oe, a, dx, dy, inv, ir, acc):
+        """One pair's backward: updates the pixel state bs (T, suffix) and the Gaussian's
+        gradient record acc (du, dv, dz, dr2d, do, dc0..2). a = min(0.99, oe), oe = o e,
+        inv = 1/(2 r2d^2), ir = 1/r2d (reciprocals hoisted out of the pixel loop)."""
+        i1a = 1.0 / (1.0 - a)
+        tt = bs[0] * i1a  # T in front of this Gaussian, undoing its (1 - a)
+        w = a * tt
+        gc = bs[2] * gd[6] + bs[3] * gd[7] + bs[4] * gd[8] + bs[5] + bs[6] * gd[2]
+        d_a = tt * gc - bs[1] * i1a  # the later Gaussians' share shrinks with (1 - a)
+        bs[1] += gc * w
+        bs[0] = tt
+        acc[2] += bs[6] * w
+        if ti.static(appearance):
+            acc[5] += bs[2] * w
+            acc[6] += bs[3] * w
+            acc[7] += bs[4] * w
+        if oe < ALPHA_MAX:  # a clamped alpha has no gradient
+            if ti.static(appearance):
+                acc[4] += d_a * e
+            q = d_a * a * 2.0 * inv  # dL/d(exponent) times d(exponent)/d(dx) / dx
+            acc[0] += q * dx
+            acc[1] += q * dy
+            acc[3] += q * (dx * dx + dy * dy) * ir
+        return bs, acc
 
     @ti.kernel
     def backward(tile_start: iarr1,  # (T+1,)
                  pairs: iarr1,  # (P,)
-                 uvz: arr2,  # (N,3)
-                 r2d: arr2,  # (L,N)
-                 cull: arr2,  # (L,N)
-                 opac: arr2,  # (L,N)
-                 vals: arr3,  # (L,N,3)
+                 gdata: gvec,  # (L,N)
                  width: ti.i32, height: ti.i32, tiles_x: ti.i32,
-                 t_final: arr3,  # (L,H,W) from forward
-                 last: iarr3,  # (L,H,W) from forward
-                 g_out_vals: arr4,  # (L,H,W,3) dL/d rendered values
-                 g_out_depth: arr2,  # (H,W)
-                 g_out_alpha: arr3,  # (L,H,W)
-                 t_cur: arr3,  # scratch (L,H,W): T behind the Gaussian being visited
-                 g_suffix: arr3,  # scratch (L,H,W): sum over later Gaussians of (g.c) a T
-                 g_uvz: arr2,  # out (N,3) zeroed: dL/du, dL/dv, dL/dz (depth output)
-                 g_r2d: arr2,  # out (L,N) zeroed
-                 g_opac: arr2,  # out (L,N) zeroed
-                 g_vals: arr3):  # out (L,N,3) zeroed
+                 bstate: bvec,  # in/out (L,H,W): T final, suffix 0, output grads, last
+                 g_out: ovec):  # out (L,N) zeroed
         if ti.static(not gpu):
             for t in range(tile_start.shape[0] - 1):
                 x0, y0 = (t % tiles_x) * tile, (t // tiles_x) * tile
                 x1, y1 = ti.min(x0 + tile, width), ti.min(y0 + tile, height)
                 start, end = tile_start[t], tile_start[t + 1]
-                for l in ti.static(range(n_layers)):
-                    for py, px in ti.ndrange((y0, y1), (x0, x1)):
-                        t_cur[l, py, px] = t_final[l, py, px]
-                        g_suffix[l, py, px] = 0.0
                 for kk in range(end - start):
                     k = end - 1 - kk  # back to front
                     g = pairs[k]
-                    u, v, z = uvz[g, 0], uvz[g, 1], uvz[g, 2]
-                    gu, gv, gz = ti.cast(0.0, real), ti.cast(0.0, real), ti.cast(0.0, real)
+                    kl = ti.cast(k - start, real)
                     for l in ti.static(range(n_layers)):
-                        reach = cull[l, g]
-                        if reach > 0:
-                            r = r2d[l, g]
-                            inv = 0.5 / (r * r)
-                            o = opac[l, g]
-                            col = ti.Vector([vals[l, g, 0], vals[l, g, 1], vals[l, g, 2]])
-                            d_col = ti.Vector([0.0, 0.0, 0.0], dt=real)
-                            d_o, d_r = ti.cast(0.0, real), ti.cast(0.0, real)
-                            ry0, ry1 = _row_span(y0, y1, v, reach)
+                        gd = gdata[l, g]
+                        if gd[4] > 0:
+                            u, v, o, ir = gd[0], gd[1], gd[5], 1.0 / gd[3]
+                            acc = ti.Vector([0.0] * GOUT, dt=real)
+                            inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey, qy, m = _box(
+                                x0, x1, y0, y1, u, v, gd[4], gd[3])
                             for py in range(ry0, ry1 + 1):
-                                dy = py - v
-                                rem = reach * reach - dy * dy
-                                if rem >= 0:
-                                    rx0, rx1 = _row_span(x0, x1, u, ti.sqrt(rem))
-                                    for px in range(rx0, rx1 + 1):
-                                        if k < last[l, py, px]:
-                                            dx = px - u
-                                            e, oe, a = alpha_at(dx, dy, inv, o)
-                                            if a >= ALPHA_MIN:
-                                                gvec = ti.Vector([g_out_vals[l, py, px, 0],
-                                                                  g_out_vals[l, py, px, 1],
-                                                                  g_out_vals[l, py, px, 2]])
-                                                tt = t_cur[l, py, px] / (1.0 - a)
-                                                w = a * tt
-                                                gc = gvec.dot(col) + g_out_alpha[l, py, px]
-                                                if ti.static(l == 0 and has_depth):
-                                                    gd = g_out_depth[py, px]
-                                                    gc += gd * z
-                                                    gz += gd * w
-                                                if ti.static(appearance):
-                                                    d_col += gvec * w
-                                                suf = g_suffix[l, py, px]
-                                                d_a = tt * gc - suf / (1.0 - a)
-                                                g_suffix[l, py, px] = suf + gc * w
-                                                t_cur[l, py, px] = tt
-                                                if oe < ALPHA_MAX:  # clamped alpha: no gradient
-                                                    if ti.static(appearance):
-                                                        d_o += d_a * e
-                                                    q = d_a * a * 2.0 * inv  # dL/d(-d^2 inv), x2inv
-                                                    gu += q * dx
-                                                    gv += q * dy
-                                                    d_r += q * (dx * dx + dy * dy) / r
-                            ti.atomic_add(g_r2d[l, g], d_r)
-                            if ti.static(appearance):
-                                ti.atomic_add(g_opac[l, g], d_o)
-                                for c in ti.static(range(3)):
-                                    ti.atomic_add(g_vals[l, g, c], d_col[c])
-                    ti.atomic_add(g_uvz[g, 0], gu)
-                    ti.atomic_add(g_uvz[g, 1], gv)
-                    ti.atomic_add(g_uvz[g, 2], gz)
+                                ex, qx = ex0, qx0
+                                for px in range(rx0, rx1 + 1):
+                                    e = ex * ey
+                                    if not recur:
+                                        e = ti.exp(-((px - u) ** 2 + (py - v) ** 2) * inv)
+                                    ex, qx = ex * qx, qx * m
+                                    a = ti.min(ALPHA_MAX, o * e)
+                                    if a >= ALPHA_MIN:
+                                        bs = bstate[l, py, px]
+                                        if kl < bs[7]:
+                                            bs, acc = pair_grad(bs, gd, e, o * e, a, px - u,
+                                                                py - v, inv, ir, acc)
+                                            bstate[l, py, px] = bs
+                                ey, qy = ey * qy, qy * m
+                            g_out[l, g] += acc  # one atomic add per Gaussian and tile
         else:
             ti.loop_config(block_dim=block)
             for idx in range((tile_start.shape[0] - 1) * block):
-                t, j = idx // block, idx % block
-                px = (t % tiles_x) * tile + j % tile
-                py = (t // tiles_x) * tile + j // tile
+                t, px, py = pixel_of(idx, tiles_x)
                 if px < width and py < height:
                     start = tile_start[t]
                     for l in ti.static(range(n_layers)):
-                        tt = t_final[l, py, px]
-                        suf = ti.cast(0.0, real)
-                        gvec = ti.Vector([g_out_vals[l, py, px, 0], g_out_vals[l, py, px, 1],
-                                          g_out_vals[l, py, px, 2]])
-                        g_a = g_out_alpha[l, py, px]
-                        gd = ti.cast(0.0, real)
-                        if ti.static(l == 0 and has_depth):
-                            gd = g_out_depth[py, px]
-                        stop = last[l, py, px]
+                        bs = bstate[l, py, px]
+                        stop = ti.min(tile_start[t + 1], start + ti.cast(bs[7], ti.i32))
                         for kk in range(stop - start):
-                            k = stop - 1 - kk  # back to front from the last contributor
-                            g = pairs[k]
-                            if cull[l, g] > 0:
-                                r = r2d[l, g]
-                                inv = 0.5 / (r * r)
-                                dx, dy = px - uvz[g, 0], py - uvz[g, 1]
-                                e, oe, a = alpha_at(dx, dy, inv, opac[l, g])
+                            g = pairs[stop - 1 - kk]  # back to front from the last contributor
+                            gd = gdata[l, g]
+                            if gd[4] > 0:
+                                inv = 0.5 / (gd[3] * gd[3])
+                                dx, dy = px - gd[0], py - gd[1]
+                                e = ti.exp(-(dx * dx + dy * dy) * inv)
+                                a = ti.min(ALPHA_MAX, gd[5] * e)
                                 if a >= ALPHA_MIN:
-                                    col = ti.Vector([vals[l, g, 0], vals[l, g, 1], vals[l, g, 2]])
-                                    tt = tt / (1.0 - a)
-                                    w = a * tt
-                                    gc = gvec.dot(col) + g_a + gd * uvz[g, 2]
-                                    if ti.static(l == 0 and has_depth):
-                                        ti.atomic_add(g_uvz[g, 2], gd * w)
-                                    if ti.static(appearance):
-                                        for c in ti.static(range(3)):
-                                            ti.atomic_add(g_vals[l, g, c], gvec[c] * w)
-                                    d_a = tt * gc - suf / (1.0 - a)
-                                    suf += gc * w
-                                    if oe < ALPHA_MAX:
-                                        if ti.static(appearance):
-                                            ti.atomic_add(g_opac[l, g], d_a * e)
-                                        q = d_a * a * 2.0 * inv
-                                        ti.atomic_add(g_uvz[g, 0], q * dx)
-                                        ti.atomic_add(g_uvz[g, 1], q * dy)
-                                        ti.atomic_add(g_r2d[l, g], q * (dx * dx + dy * dy) / r)
+                                    acc = ti.Vector([0.0] * GOUT, dt=real)
+                                    bs, acc = pair_grad(bs, gd, e, gd[5] * e, a, dx, dy, inv,
+                                                        1.0 / gd[3], acc)
+                                    g_out[l, g] += acc
 
     return forward, backward

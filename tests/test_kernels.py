@@ -1,0 +1,164 @@
+"""Forward of the Taichi splatting kernels against the dense PyTorch twin (issue 3, Show)."""
+
+import threading
+
+import pytest
+import torch
+
+from panotaichi.kernels import reference, render, render_dense
+
+FIELDS = ("color", "depth", "alpha", "semantic", "semantic_alpha")
+PATHS = [False, True]  # the CPU per-Gaussian kernels, the GPU per-pixel kernels (on the CPU)
+
+
+def make_scene(n, seed=0, dtype=torch.float32, z=(0.3, 4.0), spread=1.0, radius=(0.02, 0.12),
+               opacity=(0.05, 1.0)):
+    """Random Gaussians in front of a 30 px focal camera; returns the 7 tensors and K."""
+    g = torch.Generator().manual_seed(seed)
+
+    def rnd(*shape, lo=0.0, hi=1.0):
+        return lo + (hi - lo) * torch.rand(*shape, generator=g, dtype=torch.float64)
+
+    zs = rnd(n, lo=z[0], hi=z[1])
+    means = torch.stack([rnd(n, lo=-spread, hi=spread) * zs, rnd(n, lo=-spread, hi=spread) * zs,
+                         zs], 1)
+    t = [means, rnd(n, 3), rnd(n, lo=radius[0], hi=radius[1]), rnd(n, lo=opacity[0], hi=opacity[1]),
+         rnd(n, 3), rnd(n, lo=radius[0], hi=radius[1]), rnd(n, lo=opacity[0], hi=opacity[1])]
+    K = torch.tensor([[30.0, 0.0, 17.3], [0.0, 28.0, 12.6], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    return [x.to(dtype) for x in t], K.to(dtype)
+
+
+def assert_forward_matches(tensors, K, width, height, pixel_threads, tol=1e-4):
+    out = render(*tensors, K, width, height, pixel_threads=pixel_threads)
+    ref = render_dense(*tensors, K, width, height)
+    for name, a, b in zip(FIELDS, out, ref):
+        assert a.shape == b.shape, name
+        assert a.dtype == tensors[0].dtype, name
+        err = float((a - b).abs().max()) if a.numel() else 0.0
+        assert err < tol, f"{name}: max abs error {err}"
+    return out, ref
+
+
+def assert_stopping_fires(tensors, K, width, height, monkeypatch):
+    """The twin without the stopping rule differs visibly in both layers: the rule fires."""
+    ref = render_dense(*tensors, K, width, height)
+    with monkeypatch.context() as mp:
+        mp.setattr(reference, "T_MIN", 0.0)
+        no_stop = render_dense(*tensors, K, width, height)
+    assert float((no_stop.color - ref.color).abs().max()) > 1e-4
+    assert float((no_stop.semantic - ref.semantic).abs().max()) > 1e-4
+
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
+def test_random_scene_odd_size(pixel_threads):
+    tensors, K = make_scene(600, seed=1)
+    out, _ = assert_forward_matches(tensors, K, 37, 27, pixel_threads)  # not tile multiples
+    assert float(out.alpha.max()) > 0.5 and float(out.semantic_alpha.max()) > 0.5
+
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
+def test_over_a_thousand_gaussians_in_one_tile(pixel_threads):
+    # 1500 small, faint Gaussians all inside the first 16x16 tile: long lists, few stops.
+    tensors, K = make_scene(1500, seed=2, spread=0.2, opacity=(0.02, 0.2), radius=(0.01, 0.05))
+    K = torch.tensor([[30.0, 0.0, 7.5], [0.0, 30.0, 7.5], [0.0, 0.0, 1.0]])
+    m = tensors[0]
+    u, v = 30.0 * m[:, 0] / m[:, 2] + 7.5, 30.0 * m[:, 1] / m[:, 2] + 7.5
+    assert int(((u >= 0) & (u < 16) & (v >= 0) & (v < 16)).sum()) == 1500
+    assert_forward_matches(tensors, K, 20, 18, pixel_threads)
+
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
+def test_behind_camera_and_near_plane(pixel_threads):
+    tensors, K = make_scene(300, seed=3, z=(-1.0, 0.5))
+    means = tensors[0]
+    means[:10, 2] = torch.tensor([0.0099, 0.0100, 0.0101, 0.0105, 0.011, 0.0, -0.01, 0.02, 0.05,
+                                  0.012])
+    means[:10, :2] = 0.001  # near the optical axis, so the near ones are huge on screen
+    out, _ = assert_forward_matches(tensors, K, 33, 25, pixel_threads)
+    assert float(out.alpha.max()) > 0.5
+
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
+def test_off_screen(pixel_threads):
+    tensors, K = make_scene(400, seed=4, spread=3.0)  # most project outside the image
+    assert_forward_matches(tensors, K, 35, 26, pixel_threads)
+
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
+def test_zero_gaussians(pixel_threads):
+    tensors, K = make_scene(0)
+    out, _ = assert_forward_matches(tensors, K, 19, 7, pixel_threads)
+    assert all(float(o.abs().max()) == 0.0 for o in out)
+
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
+def test_one_by_one_image(pixel_threads):
+    tensors, K = make_scene(200, seed=5, spread=0.05)
+    K = torch.tensor([[30.0, 0.0, 0.0], [0.0, 30.0, 0.0], [0.0, 0.0, 1.0]])
+    out, _ = assert_forward_matches(tensors, K, 1, 1, pixel_threads)
+    assert float(out.alpha) > 0.0
+
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
+def test_early_termination(pixel_threads, monkeypatch):
+    # Large, nearly opaque Gaussians: T falls below 1e-4 after a few of them in most pixels.
+    tensors, K = make_scene(200, seed=6, radius=(0.3, 0.8), opacity=(0.9, 1.0), spread=0.4)
+    assert_forward_matches(tensors, K, 29, 23, pixel_threads)
+    assert_stopping_fires(tensors, K, 29, 23, monkeypatch)
+
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
+def test_float64(pixel_threads):
+    tensors, K = make_scene(300, seed=7, dtype=torch.float64)
+    assert_forward_matches(tensors, K, 21, 17, pixel_threads, tol=1e-10)
+
+
+@pytest.mark.parametrize("tile", [8, 13])
+def test_other_tile_sizes(tile):
+    tensors, K = make_scene(300, seed=8)
+    out = render(*tensors, K, 37, 27, tile=tile)
+    ref = render_dense(*tensors, K, 37, 27)
+    for name, a, b in zip(FIELDS, out, ref):
+        assert float((a - b).abs().max()) < 1e-4, name
+
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
+def test_layers_equal_both(pixel_threads):
+    tensors, K = make_scene(300, seed=9)
+    both = render(*tensors, K, 30, 20, pixel_threads=pixel_threads)
+    col = render(*tensors[:4], None, None, None, K, 30, 20, layers="color",
+                 pixel_threads=pixel_threads)
+    sem = render(tensors[0], None, None, None, *tensors[4:], K, 30, 20, layers="semantic",
+                 pixel_threads=pixel_threads)
+    assert col.semantic is None and col.semantic_alpha is None
+    assert sem.color is None and sem.depth is None and sem.alpha is None
+    for name in FIELDS[:3]:
+        assert torch.equal(getattr(col, name), getattr(both, name)), name
+    for name in FIELDS[3:]:
+        assert torch.equal(getattr(sem, name), getattr(both, name)), name
+
+
+def test_render_from_another_thread():
+    tensors, K = make_scene(100, seed=10)
+    result = {}
+
+    def work():
+        result["out"] = render(*tensors, K, 16, 12)
+
+    th = threading.Thread(target=work)
+    th.start()
+    th.join()
+    ref = render_dense(*tensors, K, 16, 12)
+    assert float((result["out"].color - ref.color).abs().max()) < 1e-4
+
+
+def test_bad_inputs():
+    tensors, K = make_scene(10)
+    with pytest.raises(ValueError, match="radius"):
+        render(tensors[0], tensors[1], tensors[2][:5], *tensors[3:], K, 8, 8)
+    with pytest.raises(ValueError, match="layers"):
+        render(*tensors, K, 8, 8, layers="depth")
+    with pytest.raises(ValueError, match="image size"):
+        render(*tensors, K, 0, 8)
+    with pytest.raises(TypeError, match="float32 or float64"):
+        render(tensors[0].half(), *tensors[1:], K, 8, 8)

@@ -1,0 +1,114 @@
+"""Backward of the Taichi splatting kernels: gradcheck and the dense twin's autograd (issue 3)."""
+
+import pytest
+import torch
+
+from panotaichi.kernels import render, render_dense
+from tests.test_kernels import PATHS, assert_stopping_fires, make_scene
+
+NAMES = ("means_cam", "rgb", "radius", "opacity", "sem", "sem_radius", "sem_opacity", "K")
+
+
+def grads(fn, tensors, K, width, height, seed=0, **kw):
+    """Gradients of a random linear function of every output w.r.t. every float input."""
+    leaves = [t.clone().requires_grad_(True) for t in tensors + [K]]
+    out = fn(*leaves[:7], leaves[7], width, height, **kw)
+    g = torch.Generator().manual_seed(seed)
+    loss = sum((torch.randn(o.shape, generator=g, dtype=torch.float64).to(o.dtype) * o).sum()
+               for o in out if o is not None)
+    loss.backward()
+    return [t.grad for t in leaves]
+
+
+def assert_grads_match(tensors, K, width, height, pixel_threads, tol=1e-3):
+    got = grads(render, tensors, K, width, height, pixel_threads=pixel_threads)
+    ref = grads(render_dense, tensors, K, width, height)
+    for name, a, b in zip(NAMES, got, ref):
+        assert a is not None and a.shape == b.shape, name
+        assert float(b.norm()) > 0, f"{name}: the case exercises no gradient"
+        rel = float((a - b).norm() / b.norm())
+        assert rel < tol, f"{name}: relative error {rel}"
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("pixel_threads", PATHS)
+def test_grads_match_twin(pixel_threads, dtype):
+    tensors, K = make_scene(400, seed=11, dtype=dtype)
+    assert_grads_match(tensors, K, 37, 27, pixel_threads)
+
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
+def test_grads_match_twin_early_termination(pixel_threads, monkeypatch):
+    tensors, K = make_scene(150, seed=12, radius=(0.2, 0.6), opacity=(0.6, 1.0), spread=0.4,
+                            dtype=torch.float64)
+    assert_stopping_fires(tensors, K, 29, 23, monkeypatch)
+    assert_grads_match(tensors, K, 29, 23, pixel_threads)
+
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
+def test_grads_near_plane_and_off_screen(pixel_threads):
+    tensors, K = make_scene(300, seed=13, z=(-0.5, 2.0), spread=2.0, dtype=torch.float64)
+    assert_grads_match(tensors, K, 33, 25, pixel_threads)
+
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
+def test_gradcheck_float64(pixel_threads):
+    # Opacities below 0.99/1.0 keep alpha off its clamp; radii large enough to span pixels.
+    tensors, K = make_scene(10, seed=14, dtype=torch.float64, radius=(0.1, 0.3),
+                            opacity=(0.3, 0.9), spread=0.3)
+    K = torch.tensor([[12.0, 0.0, 4.2], [0.0, 11.0, 3.1], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    leaves = [t.clone().requires_grad_(True) for t in tensors + [K]]
+
+    def fn(*a):
+        return tuple(render(*a[:7], a[7], 9, 7, pixel_threads=pixel_threads))
+
+    assert torch.autograd.gradcheck(fn, tuple(leaves), eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
+def test_gradcheck_float64_early_termination(pixel_threads, monkeypatch):
+    tensors, K = make_scene(8, seed=15, dtype=torch.float64, radius=(0.4, 0.7),
+                            opacity=(0.9, 0.97), spread=0.2)
+    K = torch.tensor([[12.0, 0.0, 4.2], [0.0, 11.0, 3.1], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    assert_stopping_fires(tensors, K, 9, 7, monkeypatch)
+    leaves = [t.clone().requires_grad_(True) for t in tensors]
+
+    def fn(*a):
+        return tuple(render(*a, K, 9, 7, pixel_threads=pixel_threads))
+
+    assert torch.autograd.gradcheck(fn, tuple(leaves), eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+@pytest.mark.parametrize("layers", ["color", "semantic"])
+@pytest.mark.parametrize("pixel_threads", PATHS)
+def test_layer_grads_equal_both(pixel_threads, layers):
+    tensors, K = make_scene(300, seed=16, dtype=torch.float64)
+    full = grads(render, tensors, K, 30, 20, pixel_threads=pixel_threads)
+    only = [t.clone().requires_grad_(True) for t in tensors]
+    out = render(*only, K, 30, 20, layers=layers, pixel_threads=pixel_threads)
+    # The same random weights as `grads`, for the fields this layer renders.
+    g = torch.Generator().manual_seed(0)
+    ws = [torch.randn(o.shape, generator=g, dtype=torch.float64) for o in
+          render(*tensors, K, 30, 20)]
+    loss = sum((w * o).sum() for w, o in zip(ws, out) if o is not None)
+    loss.backward()
+    idx = [1, 2, 3] if layers == "color" else [4, 5, 6]
+    for i in idx:
+        assert torch.allclose(only[i].grad, full[i], rtol=1e-10, atol=1e-12), NAMES[i]
+    other = [4, 5, 6] if layers == "color" else [1, 2, 3]
+    assert all(only[i].grad is None or float(only[i].grad.abs().max()) == 0 for i in other)
+
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
+def test_means_only_gradient_path(pixel_threads):
+    # Tracking differentiates through means_cam only: the kernels compile the appearance
+    # gradients out; the means gradient must not change.
+    tensors, K = make_scene(300, seed=17)
+    full = grads(render, tensors, K, 30, 20, pixel_threads=pixel_threads, layers="color")
+    means = tensors[0].clone().requires_grad_(True)
+    out = render(means, *tensors[1:], K, 30, 20, pixel_threads=pixel_threads, layers="color")
+    g = torch.Generator().manual_seed(0)
+    loss = sum((torch.randn(o.shape, generator=g, dtype=torch.float64).to(o.dtype) * o).sum()
+               for o in out if o is not None)
+    loss.backward()
+    assert torch.allclose(means.grad, full[0], rtol=1e-5, atol=1e-6)
