@@ -159,6 +159,17 @@ def test_bad_options_are_one_line_errors(tmp_path, capsys):
     assert "not a folder" in capsys.readouterr().err
 
 
+def test_overwrite_replaces_a_longer_scene(tmp_path, capsys):
+    out = tmp_path / "s"
+    assert main(["synth", str(out), "--frames", "5", "--size", "16x16"]) == 0
+    (out / "notes.txt").write_text("mine")
+    assert main(["synth", str(out), "--frames", "3", "--size", "16x16"]) == 2
+    assert "not empty (pass --overwrite" in capsys.readouterr().err
+    assert main(["synth", str(out), "--frames", "3", "--size", "16x16", "--overwrite"]) == 0
+    assert len(open_scene(out)) == 3 and len(list((out / "panoptic_pred").glob("*.png"))) == 3
+    assert (out / "notes.txt").read_text() == "mine"  # only the scene's own files are replaced
+
+
 # --------------------------------------------------------------------------- label noise
 
 def _toy_frame() -> tuple[np.ndarray, dict[int, Segment]]:
@@ -212,6 +223,23 @@ def test_noise_merge_split_miss():
     assert len(np.unique(out[ids == 5001])) == 2 and len(np.unique(out[ids == 6001])) == 2
     out, _ = _noisy(_only(miss_small=1.0))
     assert np.all(out[ids == 9001] == 0) and np.all(out[ids != 9001] != 0)
+    out, _ = _noisy(_only(miss_any=1.0, small_area=0.0))
+    assert np.all(out[ids > 2000] == 0) and np.all(out[ids <= 2000] != 0)  # every thing missed, stuff kept
+
+
+def test_noise_erodes_or_dilates_things():
+    ids, _ = _toy_frame()
+    grown = shrunk = 0
+    for seed in range(6):
+        out, _ = _noisy(_only(morph=1.0, morph_px=3.0), seed)
+        for g, p in _main_pred(ids, out).items():
+            if g < 5000:
+                continue
+            area, before = int((out == p).sum()), int((ids == g).sum())
+            assert area != before
+            grown += area > before
+            shrunk += area < before and np.all(out[(ids == g) & (out != p)] == 0)  # eroded rim -> void
+    assert grown and shrunk
 
 
 def test_noise_class_confusion_flickers_between_plausible_classes():
@@ -225,7 +253,7 @@ def test_noise_class_confusion_flickers_between_plausible_classes():
     assert seen <= {chair} | {CATEGORY_BY_NAME[n].id for n in CONFUSABLE["chair"]}
 
 
-def test_noise_boundaries_spurious_and_stuff():
+def test_noise_wobbles_boundaries():
     ids, _ = _toy_frame()
     out, _ = _noisy(_only(warp_px=3.0))
     assert _same_partition(ids[:10, :10], out[:10, :10])  # interiors keep their labels
@@ -240,22 +268,50 @@ def test_noise_boundaries_spurious_and_stuff():
     out, _ = _noisy(_only(boundary_void=1.0))
     void = out == 0
     assert void.sum() > 100 and not void[~edge].any()
-    counts = [len(_noisy(_only(spurious=3.0), s)[1]) - 5 for s in range(10)]
+
+
+def test_noise_spurious_segments_and_one_segment_per_stuff_class():
+    ids, _ = _toy_frame()
+    counts, true_scores, spurious_scores = [], [], []
+    for seed in range(10):
+        out, segs = _noisy(_only(spurious=3.0), seed)
+        counts.append(len(segs) - 5)
+        main = set(_main_pred(ids, out).values())
+        for i, seg in segs.items():
+            (true_scores if i in main else spurious_scores).append(seg.score)
     assert 15 < sum(counts) < 45  # Poisson(3) hallucinated segments per frame
+    assert all(0.6 <= sc <= 1.0 for sc in true_scores)
+    assert all(0.3 <= sc < 0.8 for sc in spurious_scores)  # a model is less sure of what it hallucinates
     # stuff keeps one segment per class even when a confusion makes two walls
     out, segs = _noisy(_only(confuse_stuff=1.0))
     cats = [s.category_id for s in segs.values() if not CATEGORY_DICT[s.category_id].isthing]
     assert len(cats) == len(set(cats))
 
 
+def _main_pred(gt: np.ndarray, pred: np.ndarray) -> dict[int, int]:
+    """gt id -> the predicted id covering most of that ground-truth segment."""
+    out = {}
+    for g in np.unique(gt).tolist():
+        ids, counts = np.unique(pred[gt == g], return_counts=True)
+        out[g] = int(ids[counts.argmax()])
+    return out
+
+
 def _agree(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
     """Pixels whose predicted segment is the one that covers most of their ground-truth segment."""
-    best = {g: np.bincount(np.unique(pred[gt == g], return_inverse=True)[1]).argmax() for g in np.unique(gt)}
-    uniq = {g: np.unique(pred[gt == g]) for g in np.unique(gt)}
-    major = np.zeros_like(gt)
-    for g in best:
-        major[gt == g] = uniq[g][best[g]]
+    major = np.zeros_like(pred)
+    for g, p in _main_pred(gt, pred).items():
+        major[gt == g] = p
     return pred == major
+
+
+def test_cli_noise_zero_writes_ground_truth_up_to_ids(tmp_path):
+    out = tmp_path / "clean"
+    assert main(["synth", str(out), "--frames", "3", "--size", "32x24", "--noise", "0"]) == 0
+    with open_scene(out) as sc:
+        for f in sc:
+            assert _same_partition(f.gt_labels.ids, f.pseudo_labels.ids)
+            assert np.array_equal(f.gt_labels.semantic(), f.pseudo_labels.semantic())
 
 
 def test_default_noise_scores_well_below_ground_truth(scene):

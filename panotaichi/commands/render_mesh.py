@@ -17,6 +17,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("out_dir", metavar="OUT_DIR")
     p.add_argument("--size", default=None, metavar="WxH", help="image size (intrinsics scaled to match)")
     p.add_argument("--frames", type=int, default=0, help="render only the first N poses (default: all)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the scene files in a non-empty OUT_DIR (default: refuse)")
     p.set_defaults(func=run)
 
 
@@ -25,6 +27,6 @@ def run(args: argparse.Namespace) -> int:
     from panotaichi.synth.mesh_render import render_mesh
 
     size = parse_size(args.size) if args.size else None
-    out = render_mesh(args.mesh, args.traj, args.out_dir, size=size, frames=args.frames)
+    out = render_mesh(args.mesh, args.traj, args.out_dir, size=size, frames=args.frames, overwrite=args.overwrite)
     print(f"wrote {out}")
     return 0

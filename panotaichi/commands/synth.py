@@ -25,6 +25,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", default=None, metavar="FILE", help="TOML file; its [synth] table sets the noise rates")
     p.add_argument("--set", action="append", default=[], metavar="synth.FIELD=VALUE",
                    help="override one field of [synth], e.g. --set synth.merge=0.5 (repeatable)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the scene files in a non-empty OUT_DIR (default: refuse)")
     p.set_defaults(func=run)
 
 
@@ -33,6 +35,6 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config, overrides=parse_set(args.set)).synth
     given = {k: getattr(args, k) for k in ("seed", "frames", "size", "noise") if getattr(args, k) is not None}
-    out = synth_scene(args.out_dir, replace(cfg, **given))
+    out = synth_scene(args.out_dir, replace(cfg, **given), overwrite=args.overwrite)
     print(f"wrote {out}")
     return 0

@@ -18,7 +18,7 @@ from panotaichi.io.labels import PanopticWriter
 from panotaichi.synth.camera_path import camera_path
 from panotaichi.synth.categories import CATEGORY_DICT
 from panotaichi.synth.label_noise import pseudo_labels
-from panotaichi.synth.replica_layout import ReplicaWriter
+from panotaichi.synth.replica_layout import ReplicaWriter, prepare_output
 from panotaichi.synth.room import generate_room
 from panotaichi.synth.room_render import RoomRenderer
 from panotaichi.types import Intrinsics
@@ -44,16 +44,15 @@ def synth_intrinsics(width: int, height: int) -> Intrinsics:
     return Intrinsics(fx=width / 2, fy=width / 2, cx=(width - 1) / 2, cy=(height - 1) / 2, width=width, height=height)
 
 
-def synth_scene(out_dir: str | Path, cfg: SynthConfig, progress: bool = True) -> Path:
-    """Write the scene of `cfg` under out_dir; returns out_dir."""
+def synth_scene(out_dir: str | Path, cfg: SynthConfig, progress: bool = True, overwrite: bool = False) -> Path:
+    """Write the scene of `cfg` into out_dir (absent or empty; with `overwrite`, a folder holding
+    an earlier scene); returns out_dir."""
     width, height = parse_size(cfg.size)
     if cfg.frames < 1:
         raise UserError(f"--frames {cfg.frames}: need at least one frame")
     if cfg.noise < 0:
         raise UserError(f"--noise {cfg.noise}: must be >= 0")
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise UserError("output exists and is not a folder", out)
+    out = prepare_output(out_dir, overwrite)
     intr = synth_intrinsics(width, height)
     room = generate_room(np.random.default_rng([cfg.seed, _ROOM]))
     poses = camera_path(np.random.default_rng([cfg.seed, _PATH]), cfg.frames, room)

@@ -36,10 +36,12 @@ def _random_ids(rng: np.random.Generator, n: int) -> np.ndarray:
 
 
 class _Frame:
-    """Working state: lab (H,W) int64 dense labels 1..n (0 = void), cat (n+1,) category per label."""
+    """Working state: lab (H,W) int64 dense labels 1..n (0 = void), cat (n+1,) category per label,
+    doubtful: labels a model would be less sure of (confused or hallucinated), scored lower."""
 
     def __init__(self, lab: np.ndarray, cat: np.ndarray, isthing: dict[int, bool]):
         self.lab, self.cat, self.isthing = lab, cat, isthing
+        self.doubtful: set[int] = set()
 
     def add(self, category: int) -> int:
         self.cat = np.append(self.cat, category)
@@ -111,6 +113,7 @@ def _confuse(f: _Frame, rng: np.random.Generator, p_thing: float, p_stuff: float
         options = CONFUSABLE_IDS.get(c, ())
         if options and rng.uniform() < (p_thing if f.isthing.get(c, False) else p_stuff):
             f.cat[k] = options[int(rng.integers(len(options)))]
+            f.doubtful.add(int(k))
 
 
 def _morph(f: _Frame, rng: np.random.Generator, p: float, max_px: float) -> None:
@@ -137,7 +140,9 @@ def _spurious(f: _Frame, rng: np.random.Generator, mean: float, things: list[int
         center = (int(rng.integers(W)), int(rng.integers(H)))
         axes = (int(rng.uniform(0.03, 0.12) * W) + 1, int(rng.uniform(0.03, 0.12) * H) + 1)
         cv2.ellipse(mask, center, axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
-        f.lab[mask > 0] = f.add(things[int(rng.integers(len(things)))])
+        k = f.add(things[int(rng.integers(len(things)))])
+        f.lab[mask > 0] = k
+        f.doubtful.add(k)
 
 
 def _warp(f: _Frame, rng: np.random.Generator, amp_px: float) -> None:
@@ -215,7 +220,8 @@ def pseudo_labels(ids: np.ndarray, segments: dict[int, Segment], categories: dic
     new_ids = _random_ids(rng, len(live))
     lut = np.zeros(len(f.cat), np.int64)
     lut[live] = new_ids
-    scores = rng.uniform(0.5, 1.0, size=len(live))
+    doubtful = np.array([int(k) in f.doubtful for k in live], bool)
+    scores = np.where(doubtful, rng.uniform(0.3, 0.8, size=len(live)), rng.uniform(0.6, 1.0, size=len(live)))
     out = {int(i): Segment(int(i), int(f.cat[k]), score=round(float(s), 4))
            for i, k, s in zip(new_ids, live, scores)}
     return lut[f.lab].astype(np.int32), out

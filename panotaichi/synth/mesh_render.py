@@ -17,7 +17,7 @@ from tqdm import tqdm
 from panotaichi.errors import InputError, UserError
 from panotaichi.io.layouts import REPLICA_DEFAULT
 from panotaichi.synth.raycast import Raycaster
-from panotaichi.synth.replica_layout import ReplicaWriter, find_cam_params, read_replica_trajectory
+from panotaichi.synth.replica_layout import ReplicaWriter, find_cam_params, prepare_output, read_replica_trajectory
 from panotaichi.types import Intrinsics
 
 
@@ -58,13 +58,15 @@ class MeshRenderer:
 
 
 def render_mesh(mesh_path: str | Path, traj_path: str | Path, out_dir: str | Path, size: tuple[int, int] | None = None,
-                frames: int = 0, progress: bool = True) -> Path:
+                frames: int = 0, progress: bool = True, overwrite: bool = False) -> Path:
     """Render the first `frames` poses (0 = all) of traj_path. Intrinsics: the cam_params.json beside
-    the trajectory (or in its parent), else Replica's 1200x680 camera; `size` resamples them."""
+    the trajectory (or in its parent), else Replica's 1200x680 camera; `size` resamples them.
+    out_dir: absent or empty, or (overwrite) holding an earlier scene."""
     if frames < 0:
         raise UserError(f"--frames {frames}: must be >= 0")
     poses = read_replica_trajectory(traj_path)
     verts, tris, colors = load_coloured_mesh(mesh_path)
+    prepare_output(out_dir, overwrite)
     intr = find_cam_params(traj_path) or REPLICA_DEFAULT
     if size is not None:
         intr = intr.resized(*size)

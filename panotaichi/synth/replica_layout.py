@@ -13,13 +13,34 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from panotaichi.errors import InputError
+from panotaichi.errors import InputError, UserError
 from panotaichi.io.images import check_pose
 from panotaichi.io.layouts import REPLICA_DEPTH_SCALE as DEPTH_SCALE
 from panotaichi.io.layouts import ReplicaSource
 from panotaichi.types import Intrinsics
 
 JPEG_QUALITY = 95
+
+
+# Every file a written scene holds, so that --overwrite removes exactly those (and no stale frame
+# of a longer earlier scene survives to be read with the new one).
+SCENE_FILES = ("results/frame*.jpg", "results/depth*.png", "traj.txt", "cam_params.json",
+               "panoptic_gt/*.png", "panoptic_gt/panoptic.json", "panoptic_pred/*.png", "panoptic_pred/panoptic.json")
+
+
+def prepare_output(out_dir: str | Path, overwrite: bool) -> Path:
+    """Check that out_dir can take a new scene: absent or empty, or (overwrite) holding a scene,
+    whose files are then removed. UserError otherwise."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise UserError("output exists and is not a folder", out)
+    if out.is_dir() and any(out.iterdir()):
+        if not overwrite:
+            raise UserError("output folder is not empty (pass --overwrite to replace the scene in it)", out)
+        for pattern in SCENE_FILES:
+            for p in out.glob(pattern):
+                p.unlink()
+    return out
 
 
 class ReplicaWriter:
