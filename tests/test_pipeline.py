@@ -60,7 +60,7 @@ def test_threaded_and_sequential_same_results_threads_overlap(scene, tmp_path):
         core, lifter = made
         assert core.tracked == list(range(N))  # every stage sees the frames in order
         assert [i for w, i, *_ in core.calls if w == "map"] == list(range(N))
-        assert lifter.lifted == [0, 2, 4, 6]  # lifting at the keyframes only
+        assert lifter.lifted == list(range(N))  # lifting over every mapping window
 
     def overlaps(core):
         calls = {(w, i): (a, b) for w, i, a, b in core.calls}

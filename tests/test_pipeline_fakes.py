@@ -79,7 +79,7 @@ class FakeCore:
             added = self.gmap.add(pts, torch.full((4, 3), 0.5), torch.full((4,), 0.01), 0.5)
         self._log("map", frame.index, t0)
         key = frame.index % 2 == 0
-        return FakeMap(key, added, 0, self.gmap.n, 0.1, 2, time.perf_counter() - t0, [(frame, pose)] if key else [])
+        return FakeMap(key, added, 0, self.gmap.n, 0.1, 2, time.perf_counter() - t0, [(frame, pose)])
 
     def render(self, pose, layers="both") -> RenderOutput:
         H, W = self.K.height, self.K.width

@@ -4,7 +4,7 @@ Each stage reads what earlier stages put in `frame.extras` and adds its own:
 
     tracking   extras["pose"] (4,4) c2w, extras["track"] TrackResult
     mapping    extras["map"] MapResult
-    lifting    extras["lift"] the lifter's result (keyframes only), or nothing
+    lifting    extras["lift"] the lifter's result, or nothing (geometry-only runs)
     recording  logs to the .rrd / MCAP, appends the trajectory, advances the progress bar
 
 Events for the recording's text log go to extras["events"] as (level, text): logging time in
@@ -98,7 +98,8 @@ class MappingStage:
 
 
 class LiftingStage:
-    """Spatial-temporal lifting of the pseudo-labels into the map's semantic layer, at keyframes.
+    """Spatial-temporal lifting of the pseudo-labels into the map's semantic layer, over the views
+    each mapping step optimised (the window: the current frame and its best-overlapping keyframes).
 
     lifter None: the run is geometry only and this stage passes frames through.
     """
@@ -110,7 +111,7 @@ class LiftingStage:
 
     def process(self, frame: Frame) -> Frame:
         res = frame.extras["map"]
-        if self.lifter is not None and res.is_keyframe and res.window:
+        if self.lifter is not None and res.window:
             frame.extras["lift"] = self.lifter.lift(res.window)
         return frame
 

@@ -1,0 +1,80 @@
+"""Threaded against sequential pipeline on one synthetic scene: frames/s and ATE of each.
+
+    .venv/bin/python tools/bench_pipeline.py [--frames 60] [--size 160x120] [--modes threaded,sequential]
+                                             [--set SECTION.FIELD=VALUE ...] [--json OUT]
+
+Modes: `threaded` (stages in threads, tracking of t+1 overlapping mapping of t), `no-overlap`
+(threads, but tracking waits for the previous frame's mapping), `sequential` (one thread).
+The scene is the demo's (cached under recordings/); the run settings are the demo's plus --set.
+A 3-frame warm-up run compiles the kernels first so that no mode pays for compilation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from panotaichi import backend  # noqa: E402
+from panotaichi.commands.demo import DEMO_SETTINGS, demo_scene  # noqa: E402
+from panotaichi.config import apply_overrides, load_config, parse_set  # noqa: E402
+from panotaichi.eval.report import evaluate_run  # noqa: E402
+from panotaichi.pipeline import run  # noqa: E402
+
+MODES = {
+    "threaded": {"pipeline": {"sequential": False, "overlap": True}},
+    "no-overlap": {"pipeline": {"sequential": False, "overlap": False}},
+    "sequential": {"pipeline": {"sequential": True}},
+}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--size", default="160x120")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--modes", default="threaded,sequential")
+    ap.add_argument("--arch", default="cpu")
+    ap.add_argument("--set", action="append", default=[])
+    ap.add_argument("--json", default=None, help="also write the results here")
+    args = ap.parse_args()
+    modes = args.modes.split(",")
+    unknown = set(modes) - set(MODES)
+    if unknown:
+        ap.error(f"unknown modes {sorted(unknown)}; known: {', '.join(MODES)}")
+    info = backend.init(arch=args.arch)
+    scene = demo_scene(ROOT / "recordings" / f"bench-scene-{args.frames}-{args.size}-{args.seed}", args.frames,
+                       args.size, args.seed, progress=False)
+    base = load_config(preset="replica", overrides=parse_set([*DEMO_SETTINGS, *args.set]))
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        warm = apply_overrides(base, {"reader": {"max_frames": 3}})
+        run(scene, warm, Path(tmp) / "warmup", progress=False)
+        for mode in modes:
+            cfg = apply_overrides(base, MODES[mode])
+            out = Path(tmp) / mode
+            m = run(scene, cfg, out, progress=True)
+            ev = evaluate_run(out, scene, cfg.reader, cfg.eval, progress=False)
+            results[mode] = {"fps": m["fps"], "seconds": m["seconds"], "frames": m["frames"],
+                             "ate_rmse_cm": ev.get("ate_rmse_cm"), "psnr": ev.get("psnr"), "pq": ev.get("pq"),
+                             "miou": ev.get("miou"), "seconds_per_frame": m["seconds_per_frame"]}
+    print(f"\n{args.frames} frames at {args.size}, Taichi on {info.arch} ({info.device}); settings: "
+          f"{' '.join([*DEMO_SETTINGS, *args.set])}")
+    print(f"{'mode':<12}{'frames/s':>10}{'ATE cm':>9}{'PSNR':>8}{'PQ':>8}{'mIoU':>8}   s/frame per stage")
+    for mode, r in results.items():
+        stages = " ".join(f"{k}={v:.2f}" for k, v in r["seconds_per_frame"].items())
+        fmt = lambda v, f: format(v, f) if v is not None else "-"  # noqa: E731
+        print(f"{mode:<12}{r['fps']:>10.3f}{fmt(r['ate_rmse_cm'], '>9.2f')}{fmt(r['psnr'], '>8.2f')}"
+              f"{fmt(r['pq'], '>8.2f')}{fmt(r['miou'], '>8.2f')}   {stages}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
