@@ -51,19 +51,34 @@ def test_hash_fills_to_capacity_then_grows():
     assert (moved >= 0).sum() == 256
 
 
-def test_majority_vote_matches_numpy():
+@pytest.mark.parametrize("by_view", [False, True])
+def test_majority_vote_matches_numpy(by_view):
     rng = np.random.default_rng(2)
-    slots = rng.integers(-1, 300, 20_000)
-    labels = rng.integers(-1, 6, 20_000)
-    label, share = majority_vote(torch.from_numpy(slots), torch.from_numpy(labels), 300, 6)
+    m = 20_000
+    slots = rng.integers(-1, 300, m)
+    labels = rng.integers(-1, 6, m)
+    views = rng.integers(0, 4, m)
+    weights = np.array([1, 1, 1, 3], np.int32)
+    label, share = majority_vote(torch.from_numpy(slots), torch.from_numpy(labels), 300, 6,
+                                 torch.from_numpy(views) if by_view else None,
+                                 torch.from_numpy(weights) if by_view else None)
     ok = (slots >= 0) & (labels >= 0)
-    hist = np.zeros((300, 6), np.int64)
-    np.add.at(hist, (slots[ok], labels[ok]), 1)
+    pixels = np.zeros((300, 6), np.int64)
+    np.add.at(pixels, (slots[ok], labels[ok]), 1)
+    if by_view:  # one vote per (voxel, view, label), weighted by view
+        seen = np.zeros((300, 4, 6), bool)
+        seen[slots[ok], views[ok], labels[ok]] = True
+        votes = (seen * weights[None, :, None]).sum(1)
+    else:
+        votes = pixels
     label, share = label.numpy(), share.numpy()
-    has = hist.sum(1) > 0
+    has = votes.sum(1) > 0
     assert (label[~has] == -1).all()
-    np.testing.assert_array_equal(hist[has, label[has]], hist[has].max(1))  # a most frequent label
-    np.testing.assert_allclose(share[has], hist[has].max(1) / hist[has].sum(1), rtol=1e-6)
+    rows = np.nonzero(has)[0]
+    np.testing.assert_array_equal(votes[rows, label[rows]], votes[rows].max(1))  # most votes
+    tied = votes[rows] == votes[rows].max(1, keepdims=True)
+    np.testing.assert_array_equal(pixels[rows, label[rows]], np.where(tied, pixels[rows], -1).max(1))  # then pixels
+    np.testing.assert_allclose(share[rows], votes[rows].max(1) / votes[rows].sum(1), rtol=1e-6)
 
 
 def test_voxel_keys_match_numpy_backprojection():

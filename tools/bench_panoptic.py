@@ -8,7 +8,7 @@ folder with `evaluate_run` (what `panotaichi eval` prints):
     nostl     the head learns from the raw per-frame pseudo-labels
     stl2      STL over T = 2 frames
     stl4      STL over T = 4 frames (the paper's setting)
-    persist   STL with the persistent voxel memory over the whole sequence
+    persist   STL over T = 4 frames with the persistent voxel memory (the default)
 
 Results go to OUT/results.json and a markdown table on stdout. Runs are slow on a CPU: keep
 scenes small (the defaults take minutes per variant on 2 cores).
@@ -34,8 +34,8 @@ from panotaichi.pipeline import run as run_pipeline
 VARIANTS = {
     "geometry": {"panoptic": {"enabled": False}},
     "nostl": {"stl": {"enabled": False}},
-    "stl2": {"stl": {"frames": 2}},
-    "stl4": {"stl": {"frames": 4}},
+    "stl2": {"stl": {"frames": 2, "persistent": False}},
+    "stl4": {"stl": {"frames": 4, "persistent": False}},
     "persist": {"stl": {"frames": 4, "persistent": True}},
 }
 KEYS = ("pq", "sq", "rq", "miou", "pq_scene", "id_consistency", "ate_rmse_cm", "psnr")

@@ -24,6 +24,8 @@ from panotaichi import backend
 EMPTY = (1 << 63) - 1  # key of an empty slot, also the key of "no point" (invalid depth)
 _BIAS = 1 << 20  # voxel coordinates in [-2^20, 2^20) pack into 21 bits each
 _MULT = 0x9E3779B97F4A7C15  # Fibonacci hashing multiplier
+_MAX_VOTES = 255  # field widths of the packed vote (see _best_label)
+_MAX_PIXELS = (1 << 24) - 1
 
 
 @ti.func
@@ -108,15 +110,20 @@ def _count(slots: ti.types.ndarray(dtype=ti.i64, ndim=1), weights: ti.types.ndar
 
 
 @ti.kernel
-def _best_label(table: ti.types.ndarray(dtype=ti.i64, ndim=1), counts: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                n_labels: ti.i64, best: ti.types.ndarray(dtype=ti.i64, ndim=1)):
-    # pair key = voxel slot * n_labels + label; best[voxel] = max of (count << 32 | label)
+def _best_label(table: ti.types.ndarray(dtype=ti.i64, ndim=1), votes: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                pixels: ti.types.ndarray(dtype=ti.i32, ndim=1), n_labels: ti.i64,
+                best: ti.types.ndarray(dtype=ti.i64, ndim=1), total: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+    # pair key = voxel slot * n_labels + label. best[voxel] = max over its labels of
+    # votes (8 bits) << 55 | pixels (24 bits) << 31 | label (31 bits): most votes, then most pixels
     for s in table:
         k = table[s]
         if k != ti.i64(EMPTY):
             vox = k // n_labels
             lab = k % n_labels
-            ti.atomic_max(best[vox], (ti.cast(counts[s], ti.i64) << ti.i64(32)) | lab)
+            v = ti.cast(ti.min(votes[s], _MAX_VOTES), ti.i64)
+            px = ti.cast(ti.min(pixels[s], _MAX_PIXELS), ti.i64)
+            ti.atomic_max(best[vox], (v << ti.i64(55)) | (px << ti.i64(31)) | lab)
+            ti.atomic_add(total[vox], votes[s])
 
 
 def _pow2_at_least(n: int) -> int:
@@ -203,32 +210,47 @@ def voxel_keys(depth: torch.Tensor, c2w: torch.Tensor, K, voxel_size: float) -> 
 
 
 def majority_vote(slots: torch.Tensor, labels: torch.Tensor, n_voxels: int, n_labels: int,
-                  weights: torch.Tensor | None = None, pairs: KeyTable | None = None):
-    """Per-voxel most frequent label (Eq. 13's mean of one-hot region predictions, arg-maxed).
+                  views: torch.Tensor | None = None, view_weights: torch.Tensor | None = None,
+                  pairs: KeyTable | None = None, seen: KeyTable | None = None):
+    """Per-voxel winning label: Eq. 13's mean of one-hot region predictions, arg-maxed.
 
     slots (M,) int64 voxel slot per point (-1 = none); labels (M,) int64 in [0, n_labels) or -1
-    (no vote); weights (M,) int32 votes per point (default 1). Returns (label (n_voxels,) int64,
-    -1 where no votes; share (n_voxels,) float32 = winner's votes / all votes).
+    (no vote). Without `views` every point is one vote. With views (M,) int64 in [0, V), the
+    view each point comes from, a view casts one vote (view_weights (V,) int32, default 1) for
+    each label it shows in a voxel, however many of its pixels fall there: a close view puts
+    many pixels in a voxel that a far one hits with few, and should not outvote it for that.
+    Ties go to the label with more pixels. `pairs`, `seen`: tables to reuse between calls.
+    Returns (label (n_voxels,) int64, -1 where no votes; share (n_voxels,) float32 = the
+    winner's votes / all votes).
     """
     device = slots.device
     voting = (slots >= 0) & (labels >= 0)
-    pair_keys = torch.where(voting, slots * n_labels + labels, torch.full_like(slots, EMPTY))
-    if weights is None:
-        weights = torch.ones_like(slots, dtype=torch.int32)
-    weights = torch.where(voting, weights.to(torch.int32), torch.zeros_like(weights, dtype=torch.int32))
-    if pairs is None:
-        pairs = KeyTable(2 * int(voting.sum()) + 16, device)
+    none = torch.full_like(slots, EMPTY)
+    pairs = pairs or KeyTable(1 << 16, device)
+    pairs.clear()
+    pair_slots = pairs.insert(torch.where(voting, slots * n_labels + labels, none))
+    ones = torch.ones_like(slots, dtype=torch.int32)
+    pixels = torch.zeros(pairs.capacity, dtype=torch.int32, device=device)
+    backend.launch(_count, pair_slots, ones, pixels)
+    if views is None:
+        votes = pixels
     else:
-        pairs.clear()
-    pair_slots = pairs.insert(pair_keys)
-    counts = torch.zeros(pairs.capacity, dtype=torch.int32, device=device)
-    backend.launch(_count, pair_slots, weights.contiguous(), counts)
+        n_views = int(views.max()) + 1 if len(views) else 1
+        seen = seen or KeyTable(1 << 16, device)
+        seen.clear()  # (voxel, view, label) triples: one vote each
+        seen.insert(torch.where(voting, (slots * n_views + views) * n_labels + labels, none))
+        triples = seen.table[seen.table != EMPTY]
+        view = (triples // n_labels) % n_views
+        weight = (torch.ones(n_views, dtype=torch.int32, device=device) if view_weights is None
+                  else view_weights.to(device, torch.int32))[view]
+        pair_of = pairs.lookup((triples // (n_labels * n_views)) * n_labels + triples % n_labels)
+        votes = torch.zeros(pairs.capacity, dtype=torch.int32, device=device)
+        backend.launch(_count, pair_of, weight.contiguous(), votes)
     best = torch.full((n_voxels,), -1, dtype=torch.int64, device=device)
-    backend.launch(_best_label, pairs.table, counts, int(n_labels), best)
     total = torch.zeros(n_voxels, dtype=torch.int32, device=device)
-    backend.launch(_count, torch.where(voting, slots, torch.full_like(slots, -1)), weights.contiguous(), total)
+    backend.launch(_best_label, pairs.table, votes, pixels, int(n_labels), best, total)
     has = best >= 0
-    label = torch.where(has, best & 0xFFFFFFFF, torch.full_like(best, -1))
-    share = torch.where(has, (best >> 32).to(torch.float32) / total.clamp(min=1).to(torch.float32),
+    label = torch.where(has, best & ((1 << 31) - 1), torch.full_like(best, -1))
+    share = torch.where(has, (best >> 55).to(torch.float32) / total.clamp(min=1).to(torch.float32),
                         torch.zeros(n_voxels, device=device))
     return label, share

@@ -18,9 +18,12 @@ first, through a voxel label memory:
    2D model that splits an object in one view is merged by the views that do not.
 3. Voxels the frame reaches first take its tracks.
 
-Then every voxel votes (Taichi kernels: a second hash table keyed by (voxel, track) counts the
-pairs, an atomic max over count << 32 | track picks the winner) and each pixel takes its voxel's
-winner; void pixels with depth take it too, so labels seen in one view fill holes of another.
+Then every voxel votes and each pixel takes its voxel's winner. A view casts one vote per track
+it shows in a voxel, not one per pixel: a close view puts many pixels into a voxel that a far
+view hits with a few, and would otherwise outvote every other view there (ties go to the track
+with more pixels). All in Taichi: a hash table of (voxel, view, track) triples dedupes the
+votes, one of (voxel, track) pairs counts them, an atomic max over the packed
+votes | pixels | track picks the winner; void pixels with depth take it too, so labels seen in one view fill holes of another.
 A track's class is the pixel-weighted majority of its segments' classes, so class flicker
 between views is voted away as well.
 
@@ -72,7 +75,8 @@ class SpatialTemporalLifting:
         self.categories = categories
         self.device = torch.device(device)
         self.table = KeyTable(1 << 16, self.device)
-        self.pairs = KeyTable(1 << 16, self.device)
+        self.pairs = KeyTable(1 << 16, self.device)  # scratch tables of the vote
+        self.seen = KeyTable(1 << 16, self.device)
         self._reset_memory()
 
     def _reset_memory(self) -> None:
@@ -112,19 +116,20 @@ class SpatialTemporalLifting:
             if frame.pseudo_labels is not None:
                 tracks[t] = self._associate(frame.pseudo_labels, slots[t])
 
-        # Eq. 13: every voxel takes the majority track of the pixels in it
+        # Eq. 13: every voxel takes the majority track of the views that see it
+        n_views = len(frames)
         flat_slots = slots_t
         flat_tracks = torch.from_numpy(tracks.reshape(-1)).to(self.device)
-        weights = torch.ones_like(flat_slots, dtype=torch.int32)
-        n_tracks = max(len(self.track_thing), 1)
-        if cfg.persistent:
+        flat_views = torch.arange(n_views, device=self.device).repeat_interleave(h * w)
+        view_weights = torch.ones(n_views + 1, dtype=torch.int32)
+        if cfg.persistent:  # the memory is one more view, seeing every voxel it remembers
+            view_weights[n_views] = int(cfg.memory_weight)
             flat_slots = torch.cat([flat_slots, torch.from_numpy(remembered).to(self.device)])
             flat_tracks = torch.cat([flat_tracks, torch.from_numpy(prior).to(self.device)])
-            weights = torch.cat([weights, torch.full((len(remembered),), int(cfg.memory_weight),
-                                                     dtype=torch.int32, device=self.device)])
+            flat_views = torch.cat([flat_views, torch.full((len(remembered),), n_views, device=self.device)])
         tk = time.perf_counter()
-        winner_t, share_t = majority_vote(flat_slots, flat_tracks, self.table.capacity, n_tracks,
-                                          weights, self.pairs)
+        winner_t, share_t = majority_vote(flat_slots, flat_tracks, self.table.capacity, max(len(self.track_thing), 1),
+                                          flat_views, view_weights, self.pairs, self.seen)
         kernel_s += time.perf_counter() - tk
         winner, share = winner_t.cpu().numpy(), share_t.cpu().numpy()
         if cfg.persistent:
