@@ -188,7 +188,7 @@ def pseudo_labels(ids: np.ndarray, segments: dict[int, Segment], categories: dic
     lab = np.searchsorted(present, ids) + 1
     lab[ids == 0] = 0
     isthing = {c.id: c.isthing for c in categories.values()}
-    f = _Frame(lab.astype(np.int64), np.concatenate([[0], [segments[int(i)].category_id for i in present]]),
+    f = _Frame(lab.astype(np.int64), np.array([0] + [segments[int(i)].category_id for i in present], np.int64),
                isthing)
     px = level * W / 320.0  # pixel amplitudes are given at 320 wide
     p = lambda rate: min(1.0, rate * level)  # noqa: E731
