@@ -122,6 +122,13 @@ def test_mcap_and_eval(scene, tmp_path):
     _, poses = read_tum_trajectory(run_dir / "trajectory.txt")
     p = first["/camera/pose"].pose.position
     assert np.allclose([p.x, p.y, p.z], poses[0][:3, 3], atol=1e-6)
+    # panotaichi reads it back as a scene: the run's estimated poses become its poses.
+    from panotaichi.io import open_scene
+
+    with open_scene(bag) as s:
+        frames = list(s)
+    assert len(frames) == n and np.array_equal(frames[0].color, got)
+    assert np.allclose(np.array([f.pose_gt for f in frames]), poses, atol=1e-6)
     info = subprocess.run([*rerun_cli(), "mcap", "info", str(bag)], capture_output=True, text=True, timeout=60)
     assert info.returncode == 0, info.stderr
     assert "/camera/color" in info.stdout + info.stderr

@@ -18,7 +18,8 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+# tools/profile.py would shadow the standard library's profile module (torch imports cProfile).
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != ROOT / "tools"]
 
 from panotaichi import backend  # noqa: E402
 from panotaichi.commands.demo import DEMO_SETTINGS, demo_scene  # noqa: E402

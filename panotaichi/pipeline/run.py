@@ -233,6 +233,8 @@ def _finish(run_dir, cfg, scene_dir, core, lifter, trajectory, record, recorder,
     attempt("metrics.json", lambda: (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n"))
     recorder.event(f"run {status}: {len(trajectory.rows)} frames, {metrics['gaussians']} Gaussians")
     recorder.close()
+    if recorder.warning:
+        _say(f"warning: {recorder.warning} (the file {recorder.path} is complete)")
     if mcap is not None:
         mcap.close()
     _merge_parts(run_dir)

@@ -100,6 +100,7 @@ class RerunRecorder:
             sinks.append(rr.GrpcSink(grpc_url(cfg.connect)))
         self.rec.set_sinks(*sinks, default_blueprint=blueprint)
         self._closed = False
+        self.warning: str | None = None  # set by close() when a viewer sink failed
         self._est: list[np.ndarray] = []  # positions (3,) so far, for the trajectory strips
         self._gt: list[np.ndarray] = []
         self._gt_anchor: np.ndarray | None = None  # maps GT into the estimate's world (first frame)
@@ -179,5 +180,9 @@ class RerunRecorder:
         if self._closed:
             return
         self._closed = True
-        self.rec.flush()
-        self.rec.disconnect()
+        try:
+            self.rec.flush(timeout_sec=30.0)
+        except RuntimeError as e:  # a viewer sink (--connect / --spawn) that could not be reached
+            self.warning = f"the viewer did not get the whole recording: {e}"
+        finally:
+            self.rec.disconnect()  # ends the file sink: writes the footer
