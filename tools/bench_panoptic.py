@@ -24,12 +24,15 @@ import sys
 import time
 from pathlib import Path
 
-from panotaichi import backend
-from panotaichi.config import SynthConfig, load_config, parse_set
-from panotaichi.errors import UserError
-from panotaichi.eval.report import evaluate_labels, evaluate_run
-from panotaichi.io import detect_layout
-from panotaichi.pipeline import run as run_pipeline
+# tools/profile.py would shadow the standard library's `profile`, which torch.optim imports
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
+from panotaichi import backend  # noqa: E402
+from panotaichi.config import SynthConfig, load_config, parse_set  # noqa: E402
+from panotaichi.errors import UserError  # noqa: E402
+from panotaichi.eval.report import evaluate_labels, evaluate_run  # noqa: E402
+from panotaichi.io import detect_layout  # noqa: E402
+from panotaichi.pipeline import run as run_pipeline  # noqa: E402
 
 VARIANTS = {
     "geometry": {"panoptic": {"enabled": False}},
@@ -84,7 +87,7 @@ def main(argv=None) -> int:
         from panotaichi.synth.generate import synth_scene
 
         for level in args.noise.split(","):
-            where = out / f"synth_s{args.seed}_{args.size}_n{level}"
+            where = out / f"synth_s{args.seed}_{args.size}_f{args.frames}_n{level}"
             if not where.exists():
                 synth_scene(where, SynthConfig(seed=args.seed, frames=args.frames, size=args.size,
                                                noise=float(level)))

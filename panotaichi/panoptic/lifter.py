@@ -169,7 +169,7 @@ class PanopticLifter:
             loss = self._step(targets[order[it % len(order)]])
             if loss is None:
                 break
-            sums += [float(loss.total), float(loss.ce), float(loss.dice), float(loss.focal)]
+            sums += [t.item() for t in (loss.total, loss.ce, loss.dice, loss.focal)]
             done += 1
         mean = sums / max(done, 1)
         return LiftStats(float(mean[0]), done, time.perf_counter() - start, stl_s, len(targets),
@@ -180,11 +180,10 @@ class PanopticLifter:
         """Panoptic labels of the map at c2w `pose`: ids (H,W) int32 (0 = void), {id: Segment}."""
         pc = self.cfg.panoptic
         h, w = self.intrinsics.height, self.intrinsics.width
-        with torch.no_grad():
-            with self.gmap.lock:
-                if self.gmap.n == 0:
-                    return np.zeros((h, w), np.int32), {}
-                out = self._render_semantic(pose)
+        with torch.no_grad(), self.gmap.lock:  # the lock also keeps `lift` from stepping the head meanwhile
+            if self.gmap.n == 0:
+                return np.zeros((h, w), np.int32), {}
+            out = self._render_semantic(pose)
             mask_logits, class_logits = self.head(out.semantic.reshape(-1, 3))
             valid = out.semantic_alpha.reshape(-1) > pc.silhouette_threshold
             ids, segments = panoptic_inference(mask_logits, class_logits, self.class_ids, self.isthing,

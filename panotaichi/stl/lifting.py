@@ -41,7 +41,7 @@ import numpy as np
 import torch
 
 from panotaichi.config import STLConfig
-from panotaichi.stl.hashing import KeyTable, majority_vote, voxel_keys
+from panotaichi.stl.hashing import EMPTY, KeyTable, majority_vote, voxel_keys
 from panotaichi.types import Category, Frame, PanopticLabels, Segment
 
 
@@ -148,7 +148,7 @@ class SpatialTemporalLifting:
             labels.append(self._to_labels(refined.reshape(h, w)))
             confidence.append(conf.reshape(h, w))
         return LiftResult(labels, confidence, time.perf_counter() - start, kernel_s,
-                          int((keys != torch.iinfo(torch.int64).max).sum()))
+                          int((keys != EMPTY).sum()))
 
     def _associate(self, pl: PanopticLabels, slots: np.ndarray) -> np.ndarray:
         """Track of every pixel of one frame (-1 = void); updates the voxel memory and class votes."""
