@@ -12,9 +12,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from panotaichi.config import SynthConfig
+from panotaichi.config import ReaderConfig, SynthConfig
 from panotaichi.errors import UserError
 from panotaichi.io.labels import PanopticWriter
+from panotaichi.io.scene import output_size
 from panotaichi.synth.camera_path import camera_path
 from panotaichi.synth.categories import CATEGORY_DICT
 from panotaichi.synth.label_noise import pseudo_labels
@@ -27,15 +28,10 @@ _ROOM, _PATH, _NOISE = 0, 1, 2  # purposes of the seeded generators
 
 
 def parse_size(text: str) -> tuple[int, int]:
-    """'WxH' -> (W, H); UserError when malformed or outside 8..8192."""
-    w, sep, h = str(text).lower().partition("x")
-    try:
-        width, height = int(w), int(h)
-    except ValueError:
-        width = height = 0
-    if not sep or not (8 <= width <= 8192 and 8 <= height <= 8192):
-        raise UserError(f"--size {text!r}: expected WxH with 8 <= W, H <= 8192, e.g. 320x240")
-    return width, height
+    """'WxH' -> (W, H), parsed as the scene readers parse --size (a UserError when malformed)."""
+    if not str(text).strip():
+        raise UserError("--size '': expected WxH, e.g. 320x240")
+    return output_size(synth_intrinsics(1, 1), ReaderConfig(size=text))
 
 
 def synth_intrinsics(width: int, height: int) -> Intrinsics:
