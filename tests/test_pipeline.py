@@ -200,3 +200,19 @@ def test_runner_reraises_first_error_and_stops_every_thread():
         with pytest.raises(StageError, match="stage boom failed at frame 2: ValueError: bad frame"):
             Runner(frames(), [Slow(), Boom(), Slow()], sequential=sequential).run()
     assert threading.active_count() == before
+
+
+def test_skipped_frame_is_an_event_and_a_gap(scene, tmp_path):
+    import shutil
+
+    bad = tmp_path / "scene"
+    shutil.copytree(scene, bad)
+    (bad / "results" / "frame000003.jpg").write_bytes(b"not a jpeg")
+    core_f, lift_f = factories()
+    m = run(bad, config(reader__skip_bad_frames=True), tmp_path / "r", core_factory=core_f, lifter_factory=lift_f,
+            progress=False)
+    assert m["status"] == "complete" and m["frames"] == N - 1
+    stamps, _ = read_tum_trajectory(tmp_path / "r" / "trajectory.txt")
+    assert 3 not in stamps.tolist() and len(stamps) == N - 1
+    flat = " ".join(RrdContents(tmp_path / "r" / "recording.rrd").texts())
+    assert "frames 3..3 skipped" in flat and "frame000003" in flat  # the gap and the reader's warning

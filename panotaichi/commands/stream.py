@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 import time
 import traceback
@@ -74,6 +75,8 @@ def build_config(args: argparse.Namespace) -> Config:
 
     if args.resume and not args.config:
         args.config = str(Path(args.resume) / "config.toml")
+        if not any(item.startswith("pipeline.fail_at=") for item in args.set):
+            args.set = [*args.set, "pipeline.fail_at="]  # the test hook of the first session stays there
     preset = args.format if args.format not in (None, "auto") else detect_layout(args.dataset)
     cfg = config_from_args(args, preset=preset)
     over: dict[str, dict] = {}
@@ -104,6 +107,8 @@ def run(args: argparse.Namespace) -> int:
     from panotaichi.pipeline import StageError
     from panotaichi.pipeline import run as run_pipeline
 
+    # Warnings (skipped frames, ...) go to stderr as well as to the recording's event log.
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
     cfg = build_config(args)
     run_dir = Path(args.resume) if args.resume else Path(args.out) if args.out else default_run_dir(args.dataset)
     b = cfg.backend

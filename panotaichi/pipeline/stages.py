@@ -153,6 +153,7 @@ class RecordingStage:
         self.gt_positions: list[np.ndarray] = []
         self.seconds: dict[str, list[float]] = {}  # stage -> seconds per frame
         self.ate_cm: float | None = None
+        self._last: int | None = None  # index of the previous frame recorded
 
     def process(self, frame: Frame) -> Frame:
         t0 = time.perf_counter()
@@ -169,6 +170,10 @@ class RecordingStage:
         if mp is not None:
             scalars["map/gaussians"] = mp.n_gaussians
             scalars["mapping/loss"] = mp.loss
+        events = frame.extras.setdefault("events", [])
+        if self._last is not None and frame.index > self._last + 1:
+            events.append(("warning", f"frames {self._last + 1}..{frame.index - 1} skipped (unreadable)"))
+        self._last = frame.index
         lift = frame.extras.get("lift")
         if lift is not None:
             scalars["lifting/loss"] = lift.loss
@@ -192,7 +197,7 @@ class RecordingStage:
             self.recorder.log_frame(FrameLog(
                 index=frame.index, color=frame.color, depth=frame.depth, pose=pose, render_color=color,
                 render_depth=depth, panoptic=panoptic, pseudo_labels=frame.pseudo_labels,
-                pose_gt=frame.pose_gt, scalars=scalars, events=frame.extras.get("events", []),
+                pose_gt=frame.pose_gt, scalars=scalars, events=events,
                 map_points=points))
         if self.mcap is not None:
             self.mcap.write_frame(frame.timestamp, frame.color, frame.depth, pose, color)

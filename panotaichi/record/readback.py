@@ -17,11 +17,14 @@ from panotaichi.record.rerun_recorder import CAM
 
 
 class RrdContents:
-    """rows[entity][component] -> {frame index: value as Python lists}; static rows under frame None."""
+    """rows[entity][component] -> {frame index: [values logged at that frame, in order]}, values as
+    Python lists; static rows and rows without a frame time (logged off the recording thread)
+    under frame None."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        self.rows: dict[str, dict[str, dict[int | None, object]]] = defaultdict(lambda: defaultdict(dict))
+        self.rows: dict[str, dict[str, dict[int | None, list]]] = defaultdict(
+            lambda: defaultdict(lambda: defaultdict(list)))
         for chunk in RrdReader(self.path).stream():
             batch = chunk.to_record_batch()
             entity = chunk.entity_path.lstrip("/")
@@ -32,7 +35,11 @@ class RrdContents:
                 values = batch.column(name).to_pylist()
                 for i, v in enumerate(values):
                     if v is not None:
-                        self.rows[entity][name][None if frames is None else frames[i]] = v
+                        self.rows[entity][name][None if frames is None else frames[i]].append(v)
+
+    def texts(self, entity: str = "events") -> list[str]:
+        """Every TextLog line logged at `entity`."""
+        return [t for vs in self.rows.get(entity, {}).get("TextLog:text", {}).values() for v in vs for t in v]
 
     def frames(self, entity: str, component: str) -> set[int]:
         return {k for k in self.rows.get(entity, {}).get(component, {}) if k is not None}
@@ -43,8 +50,8 @@ class RrdContents:
         out = {}
         for k, t in rows.get("Transform3D:translation", {}).items():
             T = np.eye(4)
-            T[:3, :3] = np.asarray(rows["Transform3D:mat3x3"][k][0], dtype=np.float64).reshape(3, 3).T
-            T[:3, 3] = t[0]
+            T[:3, :3] = np.asarray(rows["Transform3D:mat3x3"][k][-1][0], dtype=np.float64).reshape(3, 3).T
+            T[:3, 3] = t[-1][0]
             out[k] = T
         return out
 
@@ -52,7 +59,7 @@ class RrdContents:
         """(N,3) points of the latest line strip logged at `entity` (a trajectory so far)."""
         rows = self.rows.get(entity, {}).get("LineStrips3D:strips", {})
         last = max(k for k in rows if k is not None)
-        return np.asarray(rows[last][0], dtype=np.float64)
+        return np.asarray(rows[last][-1][0], dtype=np.float64)
 
 
 def rerun_cli() -> list[str]:

@@ -18,6 +18,7 @@ be called from a `finally` so that a Ctrl-C or a failing stage still leaves a co
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -78,6 +79,20 @@ def _instance(ids: np.ndarray) -> np.ndarray:
     return (np.asarray(ids, dtype=np.int64) % 65536).astype(np.uint16)
 
 
+class _EventHandler(logging.Handler):
+    """Forwards the package's warnings (skipped frames, ...) to the recording's event log."""
+
+    def __init__(self, recorder: "RerunRecorder"):
+        super().__init__(logging.WARNING)
+        self.recorder = recorder
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            self.recorder.event(record.getMessage(), "error" if record.levelno >= logging.ERROR else "warning")
+        except Exception:  # a logging handler must never raise
+            self.handleError(record)
+
+
 class RerunRecorder:
     """Writes `path` (.rrd) and optionally streams to a viewer (`spawn` / `connect`).
 
@@ -105,6 +120,8 @@ class RerunRecorder:
         self._gt: list[np.ndarray] = []
         self._gt_anchor: np.ndarray | None = None  # maps GT into the estimate's world (first frame)
         self._static(intrinsics, categories)
+        self._handler = _EventHandler(self)
+        logging.getLogger("panotaichi").addHandler(self._handler)
 
     def _static(self, K: Intrinsics, categories: dict[int, Category] | None) -> None:
         rr_log = self.rec.log
@@ -180,6 +197,7 @@ class RerunRecorder:
         if self._closed:
             return
         self._closed = True
+        logging.getLogger("panotaichi").removeHandler(self._handler)
         try:
             self.rec.flush(timeout_sec=30.0)
         except RuntimeError as e:  # a viewer sink (--connect / --spawn) that could not be reached
