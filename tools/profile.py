@@ -81,6 +81,19 @@ def contributing_pairs(means, radius, opacity, K, width, height) -> int:
     return total
 
 
+def pose_autograd(means_world: torch.Tensor) -> None:
+    """What a fused pose-gradient kernel could save: torch autograd of means_cam = R m + t
+    (quaternion to R included) and its backward to (q, t), given dL/dmeans_cam. means (N,3)."""
+    q = torch.tensor([0.01, -0.02, 0.03, 1.0], requires_grad=True)
+    t = torch.tensor([0.01, 0.02, -0.01], requires_grad=True)
+    x, y, z, w = q / q.norm()
+    R = torch.stack([torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)]),
+                     torch.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)]),
+                     torch.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)])])
+    cam = means_world @ R.T + t
+    cam.backward(torch.ones_like(cam))
+
+
 def median_ms(fn, runs: int) -> tuple[float, float]:
     """Median wall and process-CPU milliseconds of `runs` calls after one warm-up call.
 
@@ -139,12 +152,13 @@ def profile_case(name: str, runs: int, layers: str, grads: str, device: str) -> 
     t_fwd = median_ms(forward, runs)
     t_bwd = median_ms(backward, runs)
     t_all = median_ms(fwd_bwd, runs)
+    t_pose = median_ms(lambda: pose_autograd(means.detach()), runs)
     pairs = sum(contributing_pairs(means.detach(), r.detach(), o.detach(), K, width, height)
                 for _, r, o in lay)
     row = {"case": name, "width": width, "height": height, "gaussians": means.shape[0],
            "layers": layers, "grads": grads, "contributing_pairs": pairs}
     for key, (wall, cpu) in (("binning", t_bin), ("forward", t_fwd), ("backward", t_bwd),
-                             ("fwd_bwd", t_all)):
+                             ("fwd_bwd", t_all), ("pose_autograd", t_pose)):
         row[f"{key}_ms"], row[f"{key}_cpu_ms"] = round(wall, 2), round(cpu, 2)
     row.update({"binning_share": round(t_bin[0] / t_all[0], 3),
             "pairs_per_s": round(pairs / (t_all[0] / 1e3)), "runs": runs,
@@ -181,7 +195,8 @@ def main(argv=None) -> int:
                   f"fwd {row['forward_ms']:7.2f} ms  bwd {row['backward_ms']:7.2f} ms  "
                   f"fwd+bwd {row['fwd_bwd_ms']:7.2f} ms (cpu {row['fwd_bwd_cpu_ms']:.1f} ms)  "
                   f"({100 * row['binning_share']:.0f}% bin)"
-                  f"  {row['pairs_per_s'] / 1e6:.1f} Mpairs/s  [{row['backend']}, "
+                  f"  {row['pairs_per_s'] / 1e6:.1f} Mpairs/s  pose autograd "
+                  f"{row['pose_autograd_ms']:.2f} ms  [{row['backend']}, "
                   f"{row['device']}]", flush=True)
     return 0
 

@@ -45,10 +45,8 @@ def _forward_job(cfg: KernelConfig, means, radius, opacity, vals, k4, width, hei
     """Stages 1-3. Returns (state (L,H,W,FSTATE), saved for backward)."""
     gdata, tile_start, pairs = project_and_bin(cfg, means, radius, opacity, vals, k4, width,
                                                height)
-    state = torch.zeros(radius.shape[0], height, width, FSTATE, dtype=means.dtype,
+    state = torch.empty(radius.shape[0], height, width, FSTATE, dtype=means.dtype,
                         device=means.device)
-    state[..., 0] = 1.0
-    state[..., 6] = NOT_STOPPED
     raster_kernels(cfg)[0](tile_start, pairs, gdata, width, height, -(-width // cfg.tile), state)
     return state, (gdata, tile_start, pairs)
 
@@ -58,17 +56,15 @@ def _backward_job(cfg: KernelConfig, means, radius, k4, width, height, saved, st
     """Stage 4 then the projection's backward. g_vals (L,H,W,3), g_depth (H,W) or None,
     g_alpha (L,H,W). Returns (g_means (N,3), g_radius (L,N), g_out (L,N,GOUT))."""
     gdata, tile_start, pairs = saved
-    bstate = torch.zeros(*state.shape[:3], BSTATE, dtype=means.dtype, device=means.device)
-    bstate[..., 0] = state[..., 0]
-    bstate[..., 2:5] = g_vals
-    bstate[..., 5] = g_alpha
-    if g_depth is not None:
-        bstate[0, ..., 6] = g_depth
-    bstate[..., 7] = state[..., 6]
+    # The CPU path keeps per-pixel scratch; the GPU path keeps it in registers.
+    scratch = state.shape[:3] if not cfg.gpu else (1, 1, 1)
+    bstate = torch.empty(*scratch, BSTATE, dtype=means.dtype, device=means.device)
+    if g_depth is None:
+        g_depth = torch.zeros(1, 1, dtype=means.dtype, device=means.device)
     g_out = torch.zeros(radius.shape[0], means.shape[0], GOUT, dtype=means.dtype,
                         device=means.device)
-    raster_kernels(cfg)[1](tile_start, pairs, gdata, width, height, -(-width // cfg.tile), bstate,
-                           g_out)
+    raster_kernels(cfg)[1](tile_start, pairs, gdata, width, height, -(-width // cfg.tile), state,
+                           g_vals, g_alpha, g_depth, bstate, g_out)
     g_means = torch.zeros_like(means)
     g_radius = torch.zeros_like(radius)
     if means.shape[0]:
@@ -130,7 +126,8 @@ class _Render(torch.autograd.Function):
         g_depth = grads.pop(1) if cfg.color else None
         g_means, g_radius, g_out = backend.launch(
             _backward_job, cfg, means, radius_l, ctx.k4, *ctx.size, ctx.saved, state,
-            torch.stack(grads[0::2]), g_depth, torch.stack(grads[1::2]))
+            torch.stack(grads[0::2]).contiguous(), g_depth if g_depth is None else
+            g_depth.contiguous(), torch.stack(grads[1::2]).contiguous())
         g_v, g_opac = g_out[..., 5:8], g_out[..., 4]
         res = [None] * 8  # means, rgb, radius, opacity, sem, sem_radius, sem_opacity, K
         res[0] = g_means

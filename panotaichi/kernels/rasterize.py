@@ -22,7 +22,7 @@ import functools
 import taichi as ti
 
 from panotaichi.kernels.config import (ALPHA_MAX, ALPHA_MIN, BSTATE, FSTATE, GDATA, GOUT,
-                                       RECUR_MIN_R, T_MIN, KernelConfig)
+                                       NOT_STOPPED, RECUR_MIN_R, T_MIN, KernelConfig)
 from panotaichi.kernels.project import real_type
 
 
@@ -59,6 +59,15 @@ def _box(x0, x1, y0, y1, u, v, reach, r):
     return inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey0, qy0, m
 
 
+@ti.func
+def _step(recur, ex, qx, ey, m, dx, dy, inv):
+    """The Gaussian at the next pixel of a row of `_box`: (e, ex, qx) after stepping one column."""
+    e = ex * ey
+    if not recur:
+        e = ti.exp(-(dx * dx + dy * dy) * inv)
+    return e, ex * qx, qx * m
+
+
 @functools.lru_cache(maxsize=None)
 def raster_kernels(cfg: KernelConfig):
     """(forward, backward) rasterization kernels compiled for `cfg`."""
@@ -67,8 +76,12 @@ def raster_kernels(cfg: KernelConfig):
     ovec = ti.types.ndarray(dtype=ti.types.vector(GOUT, real), ndim=2)
     fvec = ti.types.ndarray(dtype=ti.types.vector(FSTATE, real), ndim=3)
     bvec = ti.types.ndarray(dtype=ti.types.vector(BSTATE, real), ndim=3)
+    arr2 = ti.types.ndarray(dtype=real, ndim=2)
+    arr3 = ti.types.ndarray(dtype=real, ndim=3)
+    arr4 = ti.types.ndarray(dtype=real, ndim=4)
     iarr1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
     n_layers = int(cfg.color) + int(cfg.semantic)
+    has_depth = cfg.color  # slot 0 is the colour layer exactly when it is rendered
     tile, gpu, appearance = cfg.tile, cfg.gpu, cfg.grad_appearance
     block = tile * tile
 
@@ -83,12 +96,15 @@ def raster_kernels(cfg: KernelConfig):
                 pairs: iarr1,  # (P,) Gaussian ids sorted by (tile, depth)
                 gdata: gvec,  # (L,N) records from project
                 width: ti.i32, height: ti.i32, tiles_x: ti.i32,
-                state: fvec):  # in/out (L,H,W): T=1, sums 0, last=NOT_STOPPED on entry
+                state: fvec):  # out (L,H,W)
+        fresh = ti.Vector([1.0, 0.0, 0.0, 0.0, 0.0, 0.0, NOT_STOPPED], dt=real)
         if ti.static(not gpu):
             for t in range(tile_start.shape[0] - 1):
                 x0, y0 = (t % tiles_x) * tile, (t // tiles_x) * tile
                 x1, y1 = ti.min(x0 + tile, width), ti.min(y0 + tile, height)
                 start = tile_start[t]
+                for l, py, px in ti.ndrange(n_layers, (y0, y1), (x0, x1)):
+                    state[l, py, px] = fresh
                 for k in range(start, tile_start[t + 1]):
                     g = pairs[k]
                     kl = ti.cast(k - start, real)
@@ -102,10 +118,7 @@ def raster_kernels(cfg: KernelConfig):
                             for py in range(ry0, ry1 + 1):
                                 ex, qx = ex0, qx0
                                 for px in range(rx0, rx1 + 1):
-                                    e = ex * ey
-                                    if not recur:
-                                        e = ti.exp(-((px - u) ** 2 + (py - v) ** 2) * inv)
-                                    ex, qx = ex * qx, qx * m
+                                    e, ex, qx = _step(recur, ex, qx, ey, m, px - u, py - v, inv)
                                     a = ti.min(ALPHA_MAX, o * e)
                                     if a >= ALPHA_MIN:
                                         st = state[l, py, px]
@@ -125,7 +138,7 @@ def raster_kernels(cfg: KernelConfig):
                 if px < width and py < height:
                     start = tile_start[t]
                     for l in ti.static(range(n_layers)):
-                        st = state[l, py, px]
+                        st = fresh
                         for k in range(start, tile_start[t + 1]):
                             gd = gdata[l, pairs[k]]
                             if gd[4] > 0:
@@ -168,18 +181,36 @@ def raster_kernels(cfg: KernelConfig):
             acc[3] += q * (dx * dx + dy * dy) * ir
         return bs, acc
 
+    @ti.func
+    def pixel_bstate(state: ti.template(), g_vals: ti.template(), g_alpha: ti.template(),
+                     g_depth: ti.template(), l, py, px):
+        """The backward state of a pixel: T final, suffix 0, its output grads, last."""
+        st = state[l, py, px]
+        gd = ti.cast(0.0, real)
+        if ti.static(has_depth):
+            if l == 0:
+                gd = g_depth[py, px]
+        return ti.Vector([st[0], 0.0, g_vals[l, py, px, 0], g_vals[l, py, px, 1],
+                          g_vals[l, py, px, 2], g_alpha[l, py, px], gd, st[6]], dt=real)
+
     @ti.kernel
     def backward(tile_start: iarr1,  # (T+1,)
                  pairs: iarr1,  # (P,)
                  gdata: gvec,  # (L,N)
                  width: ti.i32, height: ti.i32, tiles_x: ti.i32,
-                 bstate: bvec,  # in/out (L,H,W): T final, suffix 0, output grads, last
+                 state: fvec,  # (L,H,W) from forward
+                 g_vals: arr4,  # (L,H,W,3) dL/d rendered values
+                 g_alpha: arr3,  # (L,H,W) dL/d alpha
+                 g_depth: arr2,  # (H,W) dL/d depth (ignored without the colour layer)
+                 bstate: bvec,  # scratch (L,H,W) (CPU path)
                  g_out: ovec):  # out (L,N) zeroed
         if ti.static(not gpu):
             for t in range(tile_start.shape[0] - 1):
                 x0, y0 = (t % tiles_x) * tile, (t // tiles_x) * tile
                 x1, y1 = ti.min(x0 + tile, width), ti.min(y0 + tile, height)
                 start, end = tile_start[t], tile_start[t + 1]
+                for l, py, px in ti.ndrange(n_layers, (y0, y1), (x0, x1)):
+                    bstate[l, py, px] = pixel_bstate(state, g_vals, g_alpha, g_depth, l, py, px)
                 for kk in range(end - start):
                     k = end - 1 - kk  # back to front
                     g = pairs[k]
@@ -194,10 +225,7 @@ def raster_kernels(cfg: KernelConfig):
                             for py in range(ry0, ry1 + 1):
                                 ex, qx = ex0, qx0
                                 for px in range(rx0, rx1 + 1):
-                                    e = ex * ey
-                                    if not recur:
-                                        e = ti.exp(-((px - u) ** 2 + (py - v) ** 2) * inv)
-                                    ex, qx = ex * qx, qx * m
+                                    e, ex, qx = _step(recur, ex, qx, ey, m, px - u, py - v, inv)
                                     a = ti.min(ALPHA_MAX, o * e)
                                     if a >= ALPHA_MIN:
                                         bs = bstate[l, py, px]
@@ -214,7 +242,7 @@ def raster_kernels(cfg: KernelConfig):
                 if px < width and py < height:
                     start = tile_start[t]
                     for l in ti.static(range(n_layers)):
-                        bs = bstate[l, py, px]
+                        bs = pixel_bstate(state, g_vals, g_alpha, g_depth, l, py, px)
                         stop = ti.min(tile_start[t + 1], start + ti.cast(bs[7], ti.i32))
                         for kk in range(stop - start):
                             g = pairs[stop - 1 - kk]  # back to front from the last contributor
