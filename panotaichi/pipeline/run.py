@@ -139,9 +139,9 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
         os.replace(run_dir / RRD, run_dir / f"recording.part{k}.rrd")
     recorder = RerunRecorder(run_dir / RRD, intrinsics, categories if lifter is not None or has_labels else None,
                              cfg.record, recording_id=ck["recording_id"] if ck else None, has_gt=has_gt)
-    recorder.restore_trajectory(np.array([r[3][:3, 3] for r in rows]).reshape(-1, 3))
-    mcap = McapRecorder(cfg.record.mcap, intrinsics) if cfg.record.mcap else None
     trajectory = Trajectory(run_dir / "trajectory.txt", rows)
+    recorder.restore_trajectory(trajectory.positions())
+    mcap = McapRecorder(cfg.record.mcap, intrinsics) if cfg.record.mcap else None
     bar = tqdm(total=total, initial=offset, desc="stream", unit="frame", file=sys.stderr, disable=not progress,
                dynamic_ncols=True)
     record = RecordingStage(core, lifter, trajectory, recorder, mcap, cfg.record.map_points_every, bar)

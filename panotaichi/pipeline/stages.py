@@ -150,7 +150,7 @@ class RecordingStage:
         self.mcap = mcap
         self.map_points_every = max(0, map_points_every)
         self.progress = progress
-        self.gt_positions: list[np.ndarray] = []
+        self.ate_pairs: list[tuple[np.ndarray, np.ndarray]] = []  # (estimated, true) positions (3,)
         self.seconds: dict[str, list[float]] = {}  # stage -> seconds per frame
         self.ate_cm: float | None = None
         self._last: int | None = None  # index of the previous frame recorded
@@ -182,9 +182,11 @@ class RecordingStage:
             scalars[f"time/{st}_ms"] = s * 1000.0
         self.trajectory.append(frame, pose)
         if frame.pose_gt is not None:
-            self.gt_positions.append(np.asarray(frame.pose_gt)[:3, 3])
-            if len(self.gt_positions) == len(self.trajectory.rows) and len(self.gt_positions) >= 3:
-                self.ate_cm = ate_rmse(self.trajectory.positions(), np.array(self.gt_positions)) * 100.0
+            # Over this session's frames with ground truth (the pairs of a resumed run start here).
+            self.ate_pairs.append((pose[:3, 3], np.asarray(frame.pose_gt)[:3, 3]))
+            if len(self.ate_pairs) >= 3:
+                est, gt = (np.array(x) for x in zip(*self.ate_pairs))
+                self.ate_cm = ate_rmse(est, gt) * 100.0
                 scalars["ate/ate_rmse_cm"] = self.ate_cm
         panoptic = None
         if self.lifter is not None:
