@@ -50,10 +50,9 @@ class MeshRenderer:
         """c2w (4,4) -> colour (H,W,3) uint8 RGB (black where nothing is hit), depth (H,W) float32 metres."""
         hits = self.caster.cast(c2w)
         valid = hits.valid
-        tri = self.triangles[hits.triangle[valid]]  # (M,3) vertex indices
-        u, v = hits.bary[valid, 0:1], hits.bary[valid, 1:2]
-        rgb = np.zeros(hits.depth.shape + (3,), np.float32)
-        rgb[valid] = (1 - u - v) * self.colors[tri[:, 0]] + u * self.colors[tri[:, 1]] + v * self.colors[tri[:, 2]]
+        corner_rgb = self.colors[self.triangles[np.where(valid, hits.triangle, 0)]]  # (H,W,3 corners,3)
+        weights = np.concatenate([1 - hits.bary.sum(axis=-1, keepdims=True), hits.bary], axis=-1)  # (H,W,3)
+        rgb = np.einsum("hwk,hwkc->hwc", weights, corner_rgb) * valid[..., None]
         return np.round(np.clip(rgb, 0, 1) * 255).astype(np.uint8), hits.depth
 
 

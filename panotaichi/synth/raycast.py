@@ -30,8 +30,8 @@ class Hits:
     depth (H,W) float32 z-depth in metres; geometry (H,W) int64 geometry id; triangle (H,W) int64
     triangle index within that geometry; bary (H,W,2) float32 barycentric (u, v) of the hit, so
     that the hit point is (1-u-v) p0 + u p1 + v p2; normal (H,W,3) float32 world-frame triangle
-    normal; points (H,W,3) float32 world-frame hit points; view (H,W,3) float32 unit world-frame
-    ray directions.
+    normal; origin (3,) camera centre; dirs (H,W,3) float32 world-frame ray directions with
+    camera-frame z = 1.
     """
 
     depth: np.ndarray
@@ -39,12 +39,22 @@ class Hits:
     triangle: np.ndarray
     bary: np.ndarray
     normal: np.ndarray
-    points: np.ndarray
-    view: np.ndarray
+    origin: np.ndarray
+    dirs: np.ndarray
 
     @property
     def valid(self) -> np.ndarray:
         return self.geometry >= 0
+
+    @property
+    def points(self) -> np.ndarray:
+        """(H,W,3) float32 world-frame hit points (the camera centre where nothing is hit)."""
+        return (self.origin + self.dirs * self.depth[..., None]).astype(np.float32)
+
+    @property
+    def view(self) -> np.ndarray:
+        """(H,W,3) float32 unit world-frame ray directions."""
+        return (self.dirs / np.sqrt(np.einsum("hwc,hwc->hw", self.dirs, self.dirs))[..., None]).astype(np.float32)
 
 
 class Raycaster:
@@ -59,23 +69,19 @@ class Raycaster:
         """c2w (4,4) camera-to-world, OpenCV axes."""
         H, W = self.intr.height, self.intr.width
         R, t = c2w[:3, :3], c2w[:3, 3]
-        # world directions, length 1 / cos(angle to the axis); einsum, as BLAS threads contend on busy CPUs
-        dirs = np.einsum("nc,rc->nr", self._dirs, R)
-        rays = np.empty((dirs.shape[0], 6), dtype=np.float32)
+        rays = np.empty((H * W, 6), dtype=np.float32)
         rays[:, :3] = t
-        rays[:, 3:] = dirs
+        # world directions, length 1 / cos(angle to the axis); einsum, as BLAS threads contend on busy CPUs
+        rays[:, 3:] = np.einsum("nc,rc->nr", self._dirs, R)
         out = self.scene.cast_rays(o3d.core.Tensor(rays))
         t_hit = out["t_hit"].numpy()
         valid = np.isfinite(t_hit)
         depth = np.where(valid, t_hit, 0.0).astype(np.float32)
-        invalid_id = o3d.t.geometry.RaycastingScene.INVALID_ID
         geom = out["geometry_ids"].numpy().astype(np.int64)
-        geom[geom == invalid_id] = -1
+        geom[~valid] = -1
         tri = out["primitive_ids"].numpy().astype(np.int64)
         tri[~valid] = -1
-        points = (rays[:, :3] + rays[:, 3:] * depth[:, None]).astype(np.float32)
-        view = (dirs / np.linalg.norm(dirs, axis=1, keepdims=True)).astype(np.float32)
         return Hits(depth=depth.reshape(H, W), geometry=geom.reshape(H, W), triangle=tri.reshape(H, W),
                     bary=out["primitive_uvs"].numpy().reshape(H, W, 2),
                     normal=out["primitive_normals"].numpy().reshape(H, W, 3),
-                    points=points.reshape(H, W, 3), view=view.reshape(H, W, 3))
+                    origin=rays[0, :3].copy(), dirs=rays[:, 3:].reshape(H, W, 3))
