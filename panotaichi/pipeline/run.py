@@ -226,9 +226,9 @@ def _finish(run_dir, cfg, scene_dir, core, lifter, trajectory, record, recorder,
         metrics["ate_rmse_cm_online"] = record.ate_cm
     if evaluate:
         def score():
-            from panotaichi.eval.report import evaluate_run
+            from panotaichi.eval.report import evaluate_run, json_ready
 
-            metrics["eval"] = evaluate_run(run_dir, scene_dir, cfg.reader, cfg.eval, progress=progress)
+            metrics["eval"] = json_ready(evaluate_run(run_dir, scene_dir, cfg.reader, cfg.eval, progress=progress))
         attempt("the evaluation", score)
     attempt("metrics.json", lambda: (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n"))
     recorder.event(f"run {status}: {len(trajectory.rows)} frames, {metrics['gaussians']} Gaussians")
