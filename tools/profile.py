@@ -26,6 +26,7 @@ from panotaichi import backend
 from panotaichi.kernels import render
 from panotaichi.kernels.autograd import _DTYPES, project_and_bin
 from panotaichi.kernels.config import ALPHA_MIN, KernelConfig
+from panotaichi.slam.pose import quat_to_rotmat_torch
 
 CASES = {"ff320": (320, 240, 1), "ff640": (640, 480, 1), "ff1200": (1200, 680, 1),
          "mapped": (320, 240, 5)}
@@ -82,15 +83,11 @@ def contributing_pairs(means, radius, opacity, K, width, height) -> int:
 
 
 def pose_autograd(means_world: torch.Tensor) -> None:
-    """What a fused pose-gradient kernel could save: torch autograd of means_cam = R m + t
-    (quaternion to R included) and its backward to (q, t), given dL/dmeans_cam. means (N,3)."""
+    """What a fused pose-gradient kernel could save: torch autograd of means_cam = R(q) m + t,
+    as tracking computes it, and its backward to (q, t) given dL/dmeans_cam. means (N,3)."""
     q = torch.tensor([0.01, -0.02, 0.03, 1.0], requires_grad=True)
     t = torch.tensor([0.01, 0.02, -0.01], requires_grad=True)
-    x, y, z, w = q / q.norm()
-    R = torch.stack([torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)]),
-                     torch.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)]),
-                     torch.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)])])
-    cam = means_world @ R.T + t
+    cam = means_world @ quat_to_rotmat_torch(q).T + t
     cam.backward(torch.ones_like(cam))
 
 

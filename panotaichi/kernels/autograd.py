@@ -104,7 +104,8 @@ class _Render(torch.autograd.Function):
         def stack(i):  # (L,...) detached, contiguous, in the kernels' dtype
             return torch.stack([lay[i].detach().to(dt) for lay in layers]).contiguous()
 
-        means_d, vals_l, radius_l, opac_l = means.detach().contiguous(), stack(0), stack(1), stack(2)
+        means_d = means.detach().contiguous()
+        vals_l, radius_l, opac_l = stack(0), stack(1), stack(2)
         state, saved = backend.launch(_forward_job, cfg, means_d, radius_l, opac_l, vals_l, k4,
                                       width, height)
         ctx.cfg, ctx.k4, ctx.size, ctx.saved = cfg, k4, (width, height), saved
@@ -147,7 +148,8 @@ def _check(means_cam, per_gaussian: dict, K, width, height, tile) -> None:
     """ValueError/TypeError naming the argument whose shape or dtype does not fit."""
     if not (isinstance(means_cam, torch.Tensor) and means_cam.dim() == 2
             and means_cam.shape[1] == 3):
-        raise ValueError(f"means_cam must be a (N,3) tensor, not {getattr(means_cam, 'shape', means_cam)}")
+        got = getattr(means_cam, "shape", means_cam)
+        raise ValueError(f"means_cam must be a (N,3) tensor, not {got}")
     if means_cam.dtype not in _DTYPES:
         raise TypeError(f"means_cam must be float32 or float64, not {means_cam.dtype}")
     n = means_cam.shape[0]

@@ -91,20 +91,24 @@ def raster_kernels(cfg: KernelConfig):
         t, j = idx // block, idx % block
         return t, (t % tiles_x) * tile + j % tile, (t // tiles_x) * tile + j // tile
 
+    @ti.func
+    def fresh_state():
+        """A pixel before any Gaussian: T = 1, sums 0, not stopped."""
+        return ti.Vector([1.0, 0.0, 0.0, 0.0, 0.0, 0.0, NOT_STOPPED], dt=real)
+
     @ti.kernel
     def forward(tile_start: iarr1,  # (T+1,) pair range of each tile
                 pairs: iarr1,  # (P,) Gaussian ids sorted by (tile, depth)
                 gdata: gvec,  # (L,N) records from project
                 width: ti.i32, height: ti.i32, tiles_x: ti.i32,
                 state: fvec):  # out (L,H,W)
-        fresh = ti.Vector([1.0, 0.0, 0.0, 0.0, 0.0, 0.0, NOT_STOPPED], dt=real)
         if ti.static(not gpu):
             for t in range(tile_start.shape[0] - 1):
                 x0, y0 = (t % tiles_x) * tile, (t // tiles_x) * tile
                 x1, y1 = ti.min(x0 + tile, width), ti.min(y0 + tile, height)
                 start = tile_start[t]
                 for l, py, px in ti.ndrange(n_layers, (y0, y1), (x0, x1)):
-                    state[l, py, px] = fresh
+                    state[l, py, px] = fresh_state()
                 for k in range(start, tile_start[t + 1]):
                     g = pairs[k]
                     kl = ti.cast(k - start, real)
@@ -138,7 +142,7 @@ def raster_kernels(cfg: KernelConfig):
                 if px < width and py < height:
                     start = tile_start[t]
                     for l in ti.static(range(n_layers)):
-                        st = fresh
+                        st = fresh_state()
                         for k in range(start, tile_start[t + 1]):
                             gd = gdata[l, pairs[k]]
                             if gd[4] > 0:
