@@ -53,6 +53,8 @@ class TrackingConfig:
     early_stop: bool = True
     early_stop_patience: int = 10
     early_stop_rel_tol: float = 1e-4
+    lr_decay: float = 0.5  # after `early_stop_patience` steps without gain: restart at the best pose, lr x this
+    max_lr_decays: int = 3  # plateaus handled by a decay; the next one stops (early_stop) or steps on
     use_gt_poses: bool = False  # mapping-only run on the dataset's poses (--gt-poses)
 
 

@@ -19,29 +19,29 @@ def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, redu
     return err.sum() / max(int(mask.sum()), 1)
 
 
-@functools.lru_cache(maxsize=4)
-def _window(size: int, sigma: float, channels: int, device: str) -> torch.Tensor:
+@functools.lru_cache(maxsize=8)
+def _window_1d(size: int, sigma: float, channels: int, device: str) -> torch.Tensor:
     x = torch.arange(size, dtype=torch.float32) - (size - 1) / 2
     g = torch.exp(-(x**2) / (2 * sigma**2))
-    g = g / g.sum()
-    return (g[:, None] * g[None, :]).expand(channels, 1, size, size).contiguous().to(device)
+    return (g / g.sum()).expand(channels, 1, 1, size).contiguous().to(device)
 
 
 def ssim(a: torch.Tensor, b: torch.Tensor, size: int = 11, sigma: float = 1.5) -> torch.Tensor:
-    """Mean SSIM of two images a, b (H,W,C) in [0,1] (zero padding at the borders, as 3DGS)."""
+    """Mean SSIM of two images a, b (H,W,C) in [0,1] (zero padding at the borders, as 3DGS).
+
+    The Gaussian window is separable, so the five local moments are blurred in one grouped pass
+    of a row then a column filter (2 x 11 taps instead of 121).
+    """
     c = a.shape[-1]
-    x = a.permute(2, 0, 1)[None]
-    y = b.permute(2, 0, 1)[None]
-    w = _window(size, sigma, c, str(a.device))
+    x = a.permute(2, 0, 1)
+    y = b.permute(2, 0, 1)
+    stack = torch.cat([x, y, x * x, y * y, x * y])[None]  # (1,5C,H,W)
+    w = _window_1d(size, sigma, 5 * c, str(a.device))
     pad = size // 2
-
-    def blur(t):
-        return F.conv2d(t, w, padding=pad, groups=c)
-
-    mx, my = blur(x), blur(y)
-    sxx = blur(x * x) - mx * mx
-    syy = blur(y * y) - my * my
-    sxy = blur(x * y) - mx * my
+    blurred = F.conv2d(F.conv2d(stack, w, padding=(0, pad), groups=5 * c),
+                       w.transpose(2, 3), padding=(pad, 0), groups=5 * c)[0]
+    mx, my, xx, yy, xy = blurred.split(c)
+    sxx, syy, sxy = xx - mx * mx, yy - my * my, xy - mx * my
     c1, c2 = 0.01**2, 0.03**2
     s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
     return s.mean()

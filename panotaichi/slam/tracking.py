@@ -52,11 +52,15 @@ def track_frame(snap: MapSnapshot, view: View, init_c2w: np.ndarray, intr: Intri
         base = world_to_camera(snap.means, init_c2w)  # (N,3) in the predicted camera frame
     dq = torch.tensor([0.0, 0.0, 0.0, 1.0], device=base.device, requires_grad=True)
     dt = torch.zeros(3, device=base.device, requires_grad=True)
-    opt = torch.optim.Adam([{"params": [dq], "lr": cfg.lr_rotation},
-                            {"params": [dt], "lr": cfg.lr_translation}])
+    scale = 1.0  # step-size factor, cut by cfg.lr_decay on each plateau
+
+    def adam():
+        return torch.optim.Adam([{"params": [dq], "lr": cfg.lr_rotation * scale},
+                                 {"params": [dt], "lr": cfg.lr_translation * scale}])
+
+    opt = adam()
     best = (math.inf, dq.detach().clone(), dt.detach().clone())
-    since_best = 0
-    it = 0
+    since_best, decays, it = 0, 0, 0
     for it in range(1, cfg.iterations + 1):
         R = quat_to_rotmat_torch(dq)
         out = render_snapshot(snap, base @ R.T + dt, intr)
@@ -64,15 +68,23 @@ def track_frame(snap: MapSnapshot, view: View, init_c2w: np.ndarray, intr: Intri
         value = float(loss.detach())
         if not math.isfinite(value):
             break
-        # keep the pose that produced this loss (the parameters before the step)
-        if value < best[0] * (1.0 - cfg.early_stop_rel_tol):
-            since_best = 0
-        else:
-            since_best += 1
-        if value < best[0]:
+        improved = value < best[0] * (1.0 - cfg.early_stop_rel_tol)
+        since_best = 0 if improved else since_best + 1
+        if value < best[0]:  # the pose that produced this loss: the parameters before the step
             best = (value, dq.detach().clone(), dt.detach().clone())
-        if cfg.early_stop and since_best >= cfg.early_stop_patience:
-            break
+        if since_best >= cfg.early_stop_patience:
+            if decays >= cfg.max_lr_decays:
+                if cfg.early_stop:
+                    break
+            else:  # Adam's fixed step oscillates around the minimum: restart from the best, smaller
+                decays += 1
+                scale *= cfg.lr_decay
+                since_best = 0
+                with torch.no_grad():
+                    dq.copy_(best[1])
+                    dt.copy_(best[2])
+                opt = adam()
+                continue
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
