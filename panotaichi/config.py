@@ -117,7 +117,6 @@ class STLConfig:
     persistent: bool = True  # a voxel memory over the whole sequence (False: the paper's T-frame STL)
     min_overlap: float = 0.5  # share of a segment's already-labelled voxels a track needs to claim it
     min_pixels: int = 20  # and at least this many pixels
-    memory_weight: int = 2  # votes of the persistent memory's label in each voxel
     fill_void: bool = True  # void pixels with depth take their voxel's label
 
 

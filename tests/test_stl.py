@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from panotaichi.config import STLConfig
-from panotaichi.stl import EMPTY, KeyTable, SpatialTemporalLifting, majority_vote, voxel_keys
+from panotaichi.stl import EMPTY, KeyTable, SpatialTemporalLifting, VoteTable, majority_vote, voxel_keys
 from panotaichi.types import Category, Frame, Intrinsics, PanopticLabels, Segment
 
 
@@ -59,7 +59,7 @@ def test_majority_vote_matches_numpy(by_view):
     labels = rng.integers(-1, 6, m)
     views = rng.integers(0, 4, m)
     weights = np.array([1, 1, 1, 3], np.int32)
-    label, share = majority_vote(torch.from_numpy(slots), torch.from_numpy(labels), 300, 6,
+    label, share = majority_vote(torch.from_numpy(slots), torch.from_numpy(labels), 300,
                                  torch.from_numpy(views) if by_view else None,
                                  torch.from_numpy(weights) if by_view else None)
     ok = (slots >= 0) & (labels >= 0)
@@ -163,3 +163,25 @@ def test_stl_persistent_keeps_ids_over_windows():
     fresh = SpatialTemporalLifting(STLConfig(persistent=False, min_pixels=5), CATS)
     fresh(views[:2])
     assert len(fresh.track_thing) == 2  # a fresh memory per call: 2 tracks for 2 objects
+
+
+def test_votes_follow_a_voxel_table_rehash():
+    rng = np.random.default_rng(4)
+    table = KeyTable(1024)
+    keys = torch.from_numpy(rng.choice(1 << 40, 300, replace=False).astype(np.int64))
+    point_keys = keys[torch.from_numpy(rng.integers(0, 300, 5000))]
+    slots = table.insert(point_keys, max_load=20.0)
+    votes = VoteTable()
+    votes.add(slots, torch.from_numpy(rng.integers(0, 5, 5000)), torch.from_numpy(rng.integers(0, 3, 5000)))
+    before, share_before = votes.winners(table.capacity)
+    old = KeyTable(1024)
+    old.table = table.table.clone()  # the table as it was, to look the keys up in
+    table.insert(torch.from_numpy(rng.choice(1 << 40, 3000, replace=False).astype(np.int64) + (1 << 41)),
+                 max_load=20.0)  # overflows: rehash into a larger table
+    assert table.capacity > 1024 and table.before_growth is not None
+    votes.remap_voxels(table.slot_map())
+    after, share_after = votes.winners(table.capacity)
+    new_slots, old_slots = table.lookup(keys), old.lookup(keys)
+    torch.testing.assert_close(after[new_slots], before[old_slots])
+    torch.testing.assert_close(share_after[new_slots], share_before[old_slots])
+    assert (before[old_slots] >= 0).all()

@@ -24,8 +24,10 @@ from panotaichi import backend
 EMPTY = (1 << 63) - 1  # key of an empty slot, also the key of "no point" (invalid depth)
 _BIAS = 1 << 20  # voxel coordinates in [-2^20, 2^20) pack into 21 bits each
 _MULT = 0x9E3779B97F4A7C15  # Fibonacci hashing multiplier
-_MAX_VOTES = 255  # field widths of the packed vote (see _best_label)
-_MAX_PIXELS = (1 << 24) - 1
+_LABEL_BITS = 24  # pair key = voxel slot << 24 | label
+_MAX_LABEL = (1 << _LABEL_BITS) - 1
+_VIEW_BITS = 6  # triple key = pair key << 6 | view: at most 64 views per call
+_MAX_COUNT = (1 << 16) - 1  # votes and pixels saturate here in the packed winner (see _best_label)
 
 
 @ti.func
@@ -111,18 +113,18 @@ def _count(slots: ti.types.ndarray(dtype=ti.i64, ndim=1), weights: ti.types.ndar
 
 @ti.kernel
 def _best_label(table: ti.types.ndarray(dtype=ti.i64, ndim=1), votes: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                pixels: ti.types.ndarray(dtype=ti.i32, ndim=1), n_labels: ti.i64,
-                best: ti.types.ndarray(dtype=ti.i64, ndim=1), total: ti.types.ndarray(dtype=ti.i32, ndim=1)):
-    # pair key = voxel slot * n_labels + label. best[voxel] = max over its labels of
-    # votes (8 bits) << 55 | pixels (24 bits) << 31 | label (31 bits): most votes, then most pixels
+                pixels: ti.types.ndarray(dtype=ti.i32, ndim=1), best: ti.types.ndarray(dtype=ti.i64, ndim=1),
+                total: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+    # pair key = voxel slot << 24 | label. best[voxel] = max over its labels of
+    # votes (16 bits) << 47 | pixels (16 bits) << 31 | label: most votes, then most pixels
     for s in table:
         k = table[s]
         if k != ti.i64(EMPTY):
-            vox = k // n_labels
-            lab = k % n_labels
-            v = ti.cast(ti.min(votes[s], _MAX_VOTES), ti.i64)
-            px = ti.cast(ti.min(pixels[s], _MAX_PIXELS), ti.i64)
-            ti.atomic_max(best[vox], (v << ti.i64(55)) | (px << ti.i64(31)) | lab)
+            vox = k >> ti.i64(_LABEL_BITS)
+            lab = k & ti.i64(_MAX_LABEL)
+            v = ti.cast(ti.min(votes[s], _MAX_COUNT), ti.i64)
+            px = ti.cast(ti.min(pixels[s], _MAX_COUNT), ti.i64)
+            ti.atomic_max(best[vox], (v << ti.i64(47)) | (px << ti.i64(31)) | lab)
             ti.atomic_add(total[vox], votes[s])
 
 
@@ -184,14 +186,22 @@ class KeyTable:
         if not self._try_insert(live):
             raise RuntimeError("hash table rehash overflowed")  # cannot happen: capacity > live
 
+    def slot_map(self) -> torch.Tensor:
+        """(old_capacity,) int64: the current slot of each slot of `before_growth` (-1 = was empty)."""
+        old = self.before_growth
+        out = torch.full(old.shape, -1, dtype=torch.int64, device=self.device)
+        live = old != EMPTY
+        out[live] = self.lookup(old[live].contiguous())
+        return out
+
     def remap(self, data: torch.Tensor, fill=0) -> torch.Tensor:
         """Move slot-aligned data (old_capacity, ...) of `before_growth` to the current slots."""
-        old_table = self.before_growth
-        if old_table is None:
+        if self.before_growth is None:
             return data
-        live = old_table != EMPTY
+        moved = self.slot_map()
+        live = moved >= 0
         out = torch.full((self.capacity, *data.shape[1:]), fill, dtype=data.dtype, device=self.device)
-        out[self.lookup(old_table[live].contiguous())] = data[live]
+        out[moved[live]] = data[live]
         return out
 
 
@@ -209,48 +219,83 @@ def voxel_keys(depth: torch.Tensor, c2w: torch.Tensor, K, voxel_size: float) -> 
     return keys
 
 
-def majority_vote(slots: torch.Tensor, labels: torch.Tensor, n_voxels: int, n_labels: int,
-                  views: torch.Tensor | None = None, view_weights: torch.Tensor | None = None,
-                  pairs: KeyTable | None = None, seen: KeyTable | None = None):
-    """Per-voxel winning label: Eq. 13's mean of one-hot region predictions, arg-maxed.
+class VoteTable:
+    """Votes for (voxel, label) pairs, in Taichi hash tables, accumulated over `add` calls.
 
-    slots (M,) int64 voxel slot per point (-1 = none); labels (M,) int64 in [0, n_labels) or -1
-    (no vote). Without `views` every point is one vote. With views (M,) int64 in [0, V), the
-    view each point comes from, a view casts one vote (view_weights (V,) int32, default 1) for
-    each label it shows in a voxel, however many of its pixels fall there: a close view puts
-    many pixels in a voxel that a far one hits with few, and should not outvote it for that.
-    Ties go to the label with more pixels. `pairs`, `seen`: tables to reuse between calls.
-    Returns (label (n_voxels,) int64, -1 where no votes; share (n_voxels,) float32 = the
-    winner's votes / all votes).
+    A view casts one vote (times its weight) for each label it shows in a voxel, however many of
+    its pixels fall there: a close view puts many pixels in a voxel that a far one hits with a
+    few, and should not outvote it for that. Pixels are counted too, to break ties.
     """
-    device = slots.device
-    voting = (slots >= 0) & (labels >= 0)
-    none = torch.full_like(slots, EMPTY)
-    pairs = pairs or KeyTable(1 << 16, device)
-    pairs.clear()
-    pair_slots = pairs.insert(torch.where(voting, slots * n_labels + labels, none))
-    ones = torch.ones_like(slots, dtype=torch.int32)
-    pixels = torch.zeros(pairs.capacity, dtype=torch.int32, device=device)
-    backend.launch(_count, pair_slots, ones, pixels)
+
+    def __init__(self, device: str | torch.device = "cpu"):
+        self.device = torch.device(device)
+        self.pairs = KeyTable(1 << 16, self.device)  # voxel slot << 24 | label
+        self.votes = torch.zeros(self.pairs.capacity, dtype=torch.int32, device=self.device)
+        self.pixels = torch.zeros_like(self.votes)
+        self._triples = KeyTable(1 << 16, self.device)  # scratch: (pair, view) of one call
+
+    def clear(self) -> None:
+        self.pairs.clear()
+        self.votes.zero_()
+        self.pixels.zero_()
+
+    def _insert_pairs(self, keys: torch.Tensor) -> torch.Tensor:
+        slots = self.pairs.insert(keys)
+        if self.pairs.before_growth is not None:
+            self.votes = self.pairs.remap(self.votes)
+            self.pixels = self.pairs.remap(self.pixels)
+        return slots
+
+    def add(self, slots: torch.Tensor, labels: torch.Tensor, views: torch.Tensor,
+            view_weights: torch.Tensor | None = None) -> None:
+        """slots (M,) int64 voxel slot per point (-1 = none); labels (M,) int64 in [0, 2^24) or -1
+        (no vote); views (M,) int64 in [0, 64): the view of each point; view_weights (V,) int32."""
+        voting = (slots >= 0) & (labels >= 0)
+        none = torch.full_like(slots, EMPTY)
+        pair_keys = torch.where(voting, (slots << _LABEL_BITS) | labels, none)
+        pair_slots = self._insert_pairs(pair_keys)
+        backend.launch(_count, pair_slots, torch.ones_like(slots, dtype=torch.int32), self.pixels)
+        self._triples.clear()
+        self._triples.insert(torch.where(voting, (pair_keys << _VIEW_BITS) | views, none))
+        triples = self._triples.table[self._triples.table != EMPTY]
+        view = triples & ((1 << _VIEW_BITS) - 1)
+        n_views = int(view.max()) + 1 if len(view) else 1
+        weights = torch.ones(n_views, dtype=torch.int32, device=self.device) if view_weights is None else \
+            view_weights.to(self.device, torch.int32)
+        backend.launch(_count, self.pairs.lookup(triples >> _VIEW_BITS), weights[view].contiguous(), self.votes)
+
+    def winners(self, n_voxels: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(label (n_voxels,) int64, -1 where no votes; share (n_voxels,) float32 = the winner's
+        votes / all votes in its voxel)."""
+        best = torch.full((n_voxels,), -1, dtype=torch.int64, device=self.device)
+        total = torch.zeros(n_voxels, dtype=torch.int32, device=self.device)
+        backend.launch(_best_label, self.pairs.table, self.votes, self.pixels, best, total)
+        has = best >= 0
+        label = torch.where(has, best & _MAX_LABEL, torch.full_like(best, -1))
+        share = torch.where(has, (best >> 47).to(torch.float32) / total.clamp(min=1).to(torch.float32),
+                            torch.zeros(n_voxels, device=self.device))
+        return label, share
+
+    def remap_voxels(self, voxel_map: torch.Tensor) -> None:
+        """The voxel table was rehashed: voxel_map (old_capacity,) int64 gives each old slot's new one."""
+        live = self.pairs.table != EMPTY
+        keys = self.pairs.table[live]
+        moved = (voxel_map[keys >> _LABEL_BITS] << _LABEL_BITS) | (keys & _MAX_LABEL)
+        votes, pixels = self.votes[live], self.pixels[live]
+        self.clear()
+        slots = self._insert_pairs(moved)
+        self.votes[slots] = votes
+        self.pixels[slots] = pixels
+
+
+def majority_vote(slots: torch.Tensor, labels: torch.Tensor, n_voxels: int, views: torch.Tensor | None = None,
+                  view_weights: torch.Tensor | None = None):
+    """Per-voxel winning label in one go (Eq. 13's mean of one-hot predictions, arg-maxed): see
+    VoteTable. Without `views` every point is its own view, i.e. one vote per pixel."""
+    table = VoteTable(slots.device)
     if views is None:
-        votes = pixels
+        table.add(slots, labels, torch.zeros_like(slots))
+        table.votes.copy_(table.pixels)  # one vote per pixel
     else:
-        n_views = int(views.max()) + 1 if len(views) else 1
-        seen = seen or KeyTable(1 << 16, device)
-        seen.clear()  # (voxel, view, label) triples: one vote each
-        seen.insert(torch.where(voting, (slots * n_views + views) * n_labels + labels, none))
-        triples = seen.table[seen.table != EMPTY]
-        view = (triples // n_labels) % n_views
-        weight = (torch.ones(n_views, dtype=torch.int32, device=device) if view_weights is None
-                  else view_weights.to(device, torch.int32))[view]
-        pair_of = pairs.lookup((triples // (n_labels * n_views)) * n_labels + triples % n_labels)
-        votes = torch.zeros(pairs.capacity, dtype=torch.int32, device=device)
-        backend.launch(_count, pair_of, weight.contiguous(), votes)
-    best = torch.full((n_voxels,), -1, dtype=torch.int64, device=device)
-    total = torch.zeros(n_voxels, dtype=torch.int32, device=device)
-    backend.launch(_best_label, pairs.table, votes, pixels, int(n_labels), best, total)
-    has = best >= 0
-    label = torch.where(has, best & ((1 << 31) - 1), torch.full_like(best, -1))
-    share = torch.where(has, (best >> 55).to(torch.float32) / total.clamp(min=1).to(torch.float32),
-                        torch.zeros(n_voxels, device=device))
-    return label, share
+        table.add(slots, labels, views, view_weights)
+    return table.winners(n_voxels)

@@ -9,8 +9,8 @@ What the paper leaves open is how segment ids of different frames become compara
 numbers its segments per frame. Here they are associated with *tracks*, frame by frame, oldest
 first, through a voxel label memory:
 
-1. Every voxel remembers the track that first reached it (first come; the majority vote below
-   corrects it).
+1. Every voxel remembers a track: the winner of the last vote there, or the first track that
+   reached it.
 2. For each segment of frame t (largest first), count how many of its pixels fall in voxels that
    already carry a track, per track. If at least `min_overlap` of those pixels (and at least
    `min_pixels`) point at one track of the same kind (thing/stuff), the segment joins that
@@ -18,18 +18,20 @@ first, through a voxel label memory:
    2D model that splits an object in one view is merged by the views that do not.
 3. Voxels the frame reaches first take its tracks.
 
-Then every voxel votes and each pixel takes its voxel's winner. A view casts one vote per track
-it shows in a voxel, not one per pixel: a close view puts many pixels into a voxel that a far
-view hits with a few, and would otherwise outvote every other view there (ties go to the track
-with more pixels). All in Taichi: a hash table of (voxel, view, track) triples dedupes the
+Then every voxel votes and each pixel takes its voxel's winner; void pixels with depth take it
+too, so labels seen in one view fill holes of another. A view casts one vote per track it shows
+in a voxel, not one per pixel: a close view puts many pixels into a voxel that a far view hits
+with a few, and would otherwise outvote every other view there (ties go to the track with more
+pixels). All in Taichi (`VoteTable`): a hash table of (voxel, track, view) triples dedupes the
 votes, one of (voxel, track) pairs counts them, an atomic max over the packed
-votes | pixels | track picks the winner; void pixels with depth take it too, so labels seen in one view fill holes of another.
-A track's class is the pixel-weighted majority of its segments' classes, so class flicker
-between views is voted away as well.
+votes | pixels | track picks each voxel's winner. A track's class is the pixel-weighted majority
+of its segments' classes, so class flicker between views is voted away as well.
 
-With `persistent` the voxel table, the voxel memory (one track per voxel, joining the vote with
-`memory_weight`) and the tracks' class votes live for the whole sequence, so track ids are
-stable over the run and not only inside one window; without it each call starts afresh.
+Without `persistent` (the paper's STL) each call starts afresh: tracks, votes and memory cover
+the T frames only. With it the voxel table, the votes, the memory and the tracks' classes live
+for the whole sequence: every frame votes once, the first time it is lifted (a keyframe that
+comes back in later windows must not outvote the rest), so a voxel's label is the majority of
+every view that ever saw it, and track ids are stable over the whole run.
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ import numpy as np
 import torch
 
 from panotaichi.config import STLConfig
-from panotaichi.stl.hashing import EMPTY, KeyTable, majority_vote, voxel_keys
+from panotaichi.stl.hashing import EMPTY, KeyTable, VoteTable, voxel_keys
 from panotaichi.types import Category, Frame, PanopticLabels, Segment
 
 
@@ -74,15 +76,17 @@ class SpatialTemporalLifting:
         self.cfg = cfg
         self.categories = categories
         self.device = torch.device(device)
-        self.table = KeyTable(1 << 16, self.device)
-        self.pairs = KeyTable(1 << 16, self.device)  # scratch tables of the vote
-        self.seen = KeyTable(1 << 16, self.device)
+        self.table = KeyTable(1 << 16, self.device)  # voxel keys -> slots
+        self.votes = VoteTable(self.device)
         self._reset_memory()
 
     def _reset_memory(self) -> None:
+        self.table.clear()
+        self.votes.clear()
         self.memory = np.full(self.table.capacity, -1, dtype=np.int64)  # track per voxel slot
         self.track_thing: list[bool] = []
         self.class_votes: list[dict[int, int]] = []  # per track: category id -> pixels
+        self.voted: set[int] = set()  # frames whose votes (voxels and classes) are in
 
     def _new_track(self, isthing: bool) -> int:
         self.track_thing.append(bool(isthing))
@@ -94,7 +98,6 @@ class SpatialTemporalLifting:
         start = time.perf_counter()
         cfg = self.cfg
         if not cfg.persistent:
-            self.table.clear()
             self._reset_memory()
         h, w = frames[0][0].depth.shape
         depth = torch.from_numpy(np.stack([f.depth for f, _ in frames]).astype(np.float32)).to(self.device)
@@ -102,39 +105,32 @@ class SpatialTemporalLifting:
         tk = time.perf_counter()
         keys = voxel_keys(depth, c2w, frames[0][0].intrinsics.K, cfg.voxel_size)
         slots_t = self.table.insert(keys)
+        if self.table.before_growth is not None:  # the memory and the votes are keyed by slot
+            self.memory = self.table.remap(torch.from_numpy(self.memory).to(self.device), fill=-1).cpu().numpy()
+            self.votes.remap_voxels(self.table.slot_map())
         kernel_s = time.perf_counter() - tk
-        if self.table.before_growth is not None:  # the memory is aligned with the slots
-            mem = torch.from_numpy(self.memory).to(self.device)
-            self.memory = self.table.remap(mem, fill=-1).cpu().numpy()
         slots = slots_t.cpu().numpy().reshape(len(frames), h * w)
-        touched = np.unique(slots[slots >= 0])
-        remembered = touched[self.memory[touched] >= 0]  # before this window's frames write to it
-        prior = self.memory[remembered]
 
         tracks = np.full((len(frames), h * w), -1, dtype=np.int64)
+        new = np.zeros(len(frames), dtype=bool)  # frames voting for the first time
         for t, (frame, _) in enumerate(frames):
+            new[t] = frame.index not in self.voted
             if frame.pseudo_labels is not None:
-                tracks[t] = self._associate(frame.pseudo_labels, slots[t])
+                tracks[t] = self._associate(frame.pseudo_labels, slots[t], bool(new[t]))
+            self.voted.add(frame.index)
 
-        # Eq. 13: every voxel takes the majority track of the views that see it
-        n_views = len(frames)
-        flat_slots = slots_t
-        flat_tracks = torch.from_numpy(tracks.reshape(-1)).to(self.device)
-        flat_views = torch.arange(n_views, device=self.device).repeat_interleave(h * w)
-        view_weights = torch.ones(n_views + 1, dtype=torch.int32)
-        if cfg.persistent:  # the memory is one more view, seeing every voxel it remembers
-            view_weights[n_views] = int(cfg.memory_weight)
-            flat_slots = torch.cat([flat_slots, torch.from_numpy(remembered).to(self.device)])
-            flat_tracks = torch.cat([flat_tracks, torch.from_numpy(prior).to(self.device)])
-            flat_views = torch.cat([flat_views, torch.full((len(remembered),), n_views, device=self.device)])
+        # Eq. 13: every voxel takes the majority track of the views that see it. A view votes
+        # once: a keyframe in many windows would otherwise outvote the others in the memory.
         tk = time.perf_counter()
-        winner_t, share_t = majority_vote(flat_slots, flat_tracks, self.table.capacity, max(len(self.track_thing), 1),
-                                          flat_views, view_weights, self.pairs, self.seen)
+        if new.any():
+            pick = torch.from_numpy(np.repeat(new, h * w)).to(self.device)
+            views = torch.arange(len(frames), device=self.device).repeat_interleave(h * w)
+            self.votes.add(slots_t[pick], torch.from_numpy(tracks.reshape(-1)).to(self.device)[pick], views[pick])
+        winner_t, share_t = self.votes.winners(self.table.capacity)
         kernel_s += time.perf_counter() - tk
         winner, share = winner_t.cpu().numpy(), share_t.cpu().numpy()
-        if cfg.persistent:
-            seen = winner >= 0
-            self.memory[seen] = winner[seen]
+        seen = winner >= 0
+        self.memory[seen] = winner[seen]
 
         labels, confidence = [], []
         for t in range(len(frames)):
@@ -150,8 +146,9 @@ class SpatialTemporalLifting:
         return LiftResult(labels, confidence, time.perf_counter() - start, kernel_s,
                           int((keys != EMPTY).sum()))
 
-    def _associate(self, pl: PanopticLabels, slots: np.ndarray) -> np.ndarray:
-        """Track of every pixel of one frame (-1 = void); updates the voxel memory and class votes."""
+    def _associate(self, pl: PanopticLabels, slots: np.ndarray, vote: bool) -> np.ndarray:
+        """Track of every pixel of one frame (-1 = void); updates the voxel memory and, with
+        `vote`, the tracks' class votes."""
         local, cats, things = _segment_index(pl)
         out = np.full(local.shape, -1, dtype=np.int64)
         n_seg = len(cats)
@@ -175,23 +172,31 @@ class SpatialTemporalLifting:
                 seg_track[j] = best
             else:
                 seg_track[j] = self._new_track(bool(things[j]))
-            votes = self.class_votes[seg_track[j]]
-            votes[int(cats[j])] = votes.get(int(cats[j]), 0) + int(sizes[j])
+            if vote or not self.class_votes[seg_track[j]]:
+                votes = self.class_votes[seg_track[j]]
+                votes[int(cats[j])] = votes.get(int(cats[j]), 0) + int(sizes[j])
         out[labelled] = seg_track[local[labelled]]
         first = labelled & (slots >= 0) & (vox_track < 0)
         self.memory[slots[first]] = out[first]
         return out
 
     def state_dict(self) -> dict:
-        """The voxel table and memory (meaningful with `persistent`) and the tracks' votes."""
+        """The voxel table, votes and memory (meaningful with `persistent`) and the tracks' votes."""
+        v = self.votes
         return {"table": self.table.table.clone(), "memory": torch.from_numpy(self.memory.copy()),
-                "track_thing": list(self.track_thing), "class_votes": [dict(v) for v in self.class_votes]}
+                "pairs": v.pairs.table.clone(), "votes": v.votes.clone(), "pixels": v.pixels.clone(),
+                "track_thing": list(self.track_thing), "class_votes": [dict(c) for c in self.class_votes],
+                "voted": sorted(self.voted)}
 
     def load_state_dict(self, d: dict) -> None:
         self.table.table = d["table"].to(self.device).clone()
         self.memory = d["memory"].numpy().copy()
+        v = self.votes
+        v.pairs.table = d["pairs"].to(self.device).clone()
+        v.votes, v.pixels = d["votes"].to(self.device).clone(), d["pixels"].to(self.device).clone()
         self.track_thing = list(d["track_thing"])
-        self.class_votes = [dict(v) for v in d["class_votes"]]
+        self.class_votes = [dict(c) for c in d["class_votes"]]
+        self.voted = set(int(i) for i in d["voted"])
 
     def track_class(self, track: int) -> int:
         votes = self.class_votes[track]
