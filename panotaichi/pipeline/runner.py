@@ -92,7 +92,9 @@ class Runner:
         if self.fail_at == (stage.name, frame.index):
             raise InjectedFailure(f"pipeline.fail_at={stage.name}:{frame.index}")
         out = stage.process(frame)
-        out.extras.setdefault("seconds", {})[stage.name] = time.perf_counter() - t0
+        seconds = out.extras.setdefault("seconds", {})
+        # A stage that waited on another reports the wait as "<name>_wait", apart from its work.
+        seconds[stage.name] = time.perf_counter() - t0 - seconds.get(f"{stage.name}_wait", 0.0)
         return out
 
     def _next_source(self, it) -> Frame | object:

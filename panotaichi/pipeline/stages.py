@@ -67,7 +67,9 @@ class TrackingStage:
 
     def process(self, frame: Frame) -> Frame:
         if self.clock is not None and self._prev is not None:
+            t0 = time.perf_counter()
             self.clock.wait(self._prev)
+            frame.extras.setdefault("seconds", {})["tracking_wait"] = time.perf_counter() - t0
         self._prev = frame.index
         res = self.core.track(frame)
         frame.extras["pose"] = np.asarray(res.pose, dtype=np.float64)
