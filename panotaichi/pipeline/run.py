@@ -18,10 +18,12 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
@@ -82,6 +84,19 @@ def _merge_parts(run_dir: Path) -> None:
              f"open them together: rerun {run_dir}/recording*.rrd")
 
 
+@contextmanager
+def _sigint_shield():
+    """A second Ctrl-C while the run folder is being finished is noted, not obeyed."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, lambda *_: _say("finishing the run folder, one moment..."))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def _slice_after(cfg: Config, done: int) -> Config:
     """The reader options that start after the first `done` frames of the sliced sequence."""
     r = cfg.reader
@@ -137,8 +152,8 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
     if resume and (run_dir / RRD).exists():
         k = len(list(run_dir.glob("recording.part*.rrd")))
         os.replace(run_dir / RRD, run_dir / f"recording.part{k}.rrd")
-    recorder = RerunRecorder(run_dir / RRD, intrinsics, categories if lifter is not None or has_labels else None,
-                             cfg.record, recording_id=ck["recording_id"] if ck else None, has_gt=has_gt)
+    recorder = RerunRecorder(run_dir / RRD, intrinsics, categories, cfg.record,
+                             recording_id=ck["recording_id"] if ck else None, has_gt=has_gt)
     trajectory = Trajectory(run_dir / "trajectory.txt", rows)
     recorder.restore_trajectory(trajectory.positions())
     mcap = McapRecorder(cfg.record.mcap, intrinsics) if cfg.record.mcap else None
@@ -184,11 +199,16 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
         status = "interrupted"
         recorder.event("interrupted (Ctrl-C)", "warning")
         raise
+    except BaseException as e:  # e.g. the scene became unreadable before the stages started
+        status = "failed"
+        recorder.event(f"{type(e).__name__}: {e}", "error")
+        raise
     finally:
         bar.close()
-        metrics = _finish(run_dir, cfg, scene_dir, core, lifter, trajectory, record, recorder, mcap, categories,
-                          checkpoint, status, time.perf_counter() - t0, offset, evaluate and status == "complete",
-                          progress)
+        with _sigint_shield():
+            metrics = _finish(run_dir, cfg, scene_dir, core, lifter, trajectory, record, recorder, mcap, categories,
+                              checkpoint, status, time.perf_counter() - t0, offset,
+                              evaluate and status == "complete", progress)
         if scene is not None:
             scene.close()
     return metrics
