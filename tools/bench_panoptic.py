@@ -20,6 +20,7 @@ scenes small (the defaults take minutes per variant on 2 cores).
 
 import argparse
 import json
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -107,6 +108,8 @@ def main(argv=None) -> int:
                 continue  # done by an earlier, interrupted invocation
             cfg = load_config(preset=preset, overrides=_merge(base, VARIANTS[v]))
             run_dir = out / f"{scene.name}_{v}"
+            if run_dir.exists():  # left by an interrupted invocation: this variant has no result yet
+                shutil.rmtree(run_dir)
             t0 = time.perf_counter()
             metrics = run_pipeline(scene, cfg, run_dir, evaluate=False)
             seconds = time.perf_counter() - t0
