@@ -92,7 +92,9 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for size in args.sizes.split(","):
             views, categories, source = load_frames(size, args.frames, args.gap, Path(tmp))
-            stl = SpatialTemporalLifting(STLConfig(frames=args.frames, voxel_size=args.voxel), categories, device)
+            # T-frame STL: a persistent memory would skip the votes of frames it has seen
+            cfg = STLConfig(frames=args.frames, voxel_size=args.voxel, persistent=False)
+            stl = SpatialTemporalLifting(cfg, categories, device)
             last = {}
 
             def call():
