@@ -152,6 +152,7 @@ def test_recording_has_every_frame_and_the_trajectory(scene, tmp_path):
     core_f, lift_f = factories()
     run(scene, config(), tmp_path / "r", core_factory=core_f, lifter_factory=lift_f, progress=False)
     rrd = RrdContents(tmp_path / "r" / "recording.rrd")
+    assert rrd.blueprints == 1
     frames = set(range(N))
     for sub, comp in [("input/rgb", "EncodedImage:blob"), ("input/depth", "DepthImage:buffer"),
                       ("render/rgb", "EncodedImage:blob"), ("render/depth", "DepthImage:buffer"),

@@ -30,7 +30,10 @@ def default_blueprint(has_labels: bool = True, has_gt: bool = False) -> rrb.Blue
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial3DView(origin="world", name="map"),
+                # The frustum shows the input colour only; the other images live in the 2D grid.
+                rrb.Spatial3DView(origin="world", name="map", contents=[
+                    "+ world/**", f"- {IMG}/render/**", f"- {IMG}/input/depth", f"- {IMG}/input/semantic",
+                    f"- {IMG}/input/instance"]),
                 rrb.TextLogView(origin="events", name="events"),
                 row_shares=[3, 1],
             ),

@@ -25,7 +25,9 @@ class RrdContents:
         self.path = Path(path)
         self.rows: dict[str, dict[str, dict[int | None, list]]] = defaultdict(
             lambda: defaultdict(lambda: defaultdict(list)))
-        for chunk in RrdReader(self.path).stream():
+        reader = RrdReader(self.path)
+        self.blueprints = len(reader.blueprints())  # the default layout travels in the file
+        for chunk in reader.stream():
             batch = chunk.to_record_batch()
             entity = chunk.entity_path.lstrip("/")
             frames = batch.column("frame").to_pylist() if "frame" in batch.schema.names else None
