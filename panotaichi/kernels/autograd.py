@@ -23,7 +23,8 @@ _DTYPES = {torch.float32: "f32", torch.float64: "f64"}
 def project_and_bin(cfg: KernelConfig, means, radius, opacity, vals, k4, width, height):
     """Stages 1-2. means (N,3); radius, opacity (L,N); vals (L,N,3); k4 = (fx, fy, cx, cy).
 
-    Returns (gdata (L,N,GDATA) records, tile_start (T+1,), pairs (P,)). Owner thread only.
+    Returns (gdata (L,N,GDATA) records, rect (N,4), tile_start (T+1,), pairs (P,)).
+    Owner thread only.
     """
     dev, dt = means.device, means.dtype
     n, n_layers = means.shape[0], radius.shape[0]
@@ -31,31 +32,29 @@ def project_and_bin(cfg: KernelConfig, means, radius, opacity, vals, k4, width, 
     # Every record is written by the kernel: empty, not zeros (zeroing cost 2 ms at 76.8k).
     gdata = torch.empty(n_layers, n, GDATA, dtype=dt, device=dev)
     rect = torch.empty(n, 4, dtype=torch.int32, device=dev)
-    tile_counts = torch.zeros(tiles_x * tiles_y, dtype=torch.int32, device=dev)
     if n:
-        project_kernels(cfg)[0](means, radius, opacity, vals, *k4, width, height, tiles_x, gdata,
-                                rect, tile_counts)
-        if int(tile_counts.max()) >= NOT_STOPPED:  # "last" is stored as an exact float
-            raise ValueError(f"more than {int(NOT_STOPPED)} Gaussians in one tile")
-    tile_start, pairs = bin_pairs(cfg, rect, means[:, 2], tile_counts, tiles_x)
-    return gdata, tile_start, pairs
+        project_kernels(cfg)[0](means, radius, opacity, vals, *k4, width, height, gdata, rect)
+    tile_start, pairs = bin_pairs(cfg, rect, means[:, 2], tiles_x * tiles_y, tiles_x)
+    if tile_start.numel() > 1 and int((tile_start[1:] - tile_start[:-1]).max()) >= NOT_STOPPED:
+        raise ValueError(f"more than {int(NOT_STOPPED)} Gaussians in one tile")  # "last" is a float
+    return gdata, rect, tile_start, pairs
 
 
 def _forward_job(cfg: KernelConfig, means, radius, opacity, vals, k4, width, height):
     """Stages 1-3. Returns (state (L,H,W,FSTATE), saved for backward)."""
-    gdata, tile_start, pairs = project_and_bin(cfg, means, radius, opacity, vals, k4, width,
-                                               height)
+    gdata, rect, tile_start, pairs = project_and_bin(cfg, means, radius, opacity, vals, k4, width,
+                                                     height)
     state = torch.empty(radius.shape[0], height, width, FSTATE, dtype=means.dtype,
                         device=means.device)
     raster_kernels(cfg)[0](tile_start, pairs, gdata, width, height, -(-width // cfg.tile), state)
-    return state, (gdata, tile_start, pairs)
+    return state, (gdata, rect, tile_start, pairs)
 
 
 def _backward_job(cfg: KernelConfig, means, radius, k4, width, height, saved, state, g_vals,
                   g_depth, g_alpha):
     """Stage 4 then the projection's backward. g_vals (L,H,W,3), g_depth (H,W) or None,
     g_alpha (L,H,W). Returns (g_means (N,3), g_radius (L,N), g_out (L,N,GOUT))."""
-    gdata, tile_start, pairs = saved
+    gdata, rect, tile_start, pairs = saved
     # The CPU path keeps per-pixel scratch; the GPU path keeps it in registers.
     scratch = state.shape[:3] if not cfg.gpu else (1, 1, 1)
     bstate = torch.empty(*scratch, BSTATE, dtype=means.dtype, device=means.device)
@@ -64,7 +63,7 @@ def _backward_job(cfg: KernelConfig, means, radius, k4, width, height, saved, st
     g_out = torch.zeros(radius.shape[0], means.shape[0], GOUT, dtype=means.dtype,
                         device=means.device)
     raster_kernels(cfg)[1](tile_start, pairs, gdata, width, height, -(-width // cfg.tile), state,
-                           g_vals, g_alpha, g_depth, bstate, g_out)
+                           g_vals, g_alpha, g_depth, rect, bstate, g_out)
     g_means = torch.zeros_like(means)
     g_radius = torch.zeros_like(radius)
     if means.shape[0]:

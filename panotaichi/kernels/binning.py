@@ -1,50 +1,72 @@
 """Stage 2: Gaussian-tile pairs sorted by (tile, depth).
 
-Order: a stable sort of the visible Gaussians by depth, then a stable counting sort by tile (the
-tile histogram comes from the projection kernel). Measured on the 2-core CPU, 76.8k Gaussians, one
-torch thread: torch.sort of the float depths 7.4 ms, of their int32 bit patterns 1.2 ms (positive
-IEEE floats order like their bits, and torch sorts integers by radix), an int64 (tile, rank) key
-sort of the 1.5x as many pairs 3.9 ms. So: int bit-pattern depth sort + counting sort by tile.
-The scatter is serial on the CPU (it is sub-millisecond and keeps the order stable without a
-second sort); on a GPU a serial loop would be slow, so there the pairs get (tile, rank) int64
-keys and torch.sort (a CUDA radix sort).
-"""
+Order: a stable sort of the visible Gaussians by depth, then a stable counting sort of their
+pairs by tile. Measured on the 2-core CPU, 76.8k Gaussians, one torch thread: torch.sort of the
+float depths 7.4 ms, of their int32 bit patterns 1.2 ms (positive IEEE floats order like their
+bits, and torch sorts integers by radix), an int64 (tile, rank) key sort of the 1.5x as many pairs
+3.9 ms. So: bit-pattern depth sort, then the counting sort.
 
+The counting sort is parallel and stable: the depth-ordered Gaussians are cut into BIN_CHUNKS
+consecutive chunks; each chunk counts its pairs per tile, an exclusive prefix sum over (tile,
+chunk) gives every chunk its own cursor in every tile, and each chunk scatters in order. A serial
+scatter cost 1.8 ms at 76.8k and grew to ~7 ms at 640x480, which broke the binning budget.
+On a GPU a few chunks would leave it idle, so there the pairs get (tile, rank) int64 keys and
+torch.sort (a CUDA radix sort), and the tile ranges come from searchsorted.
+"""
 
 import functools
 
 import taichi as ti
 import torch
 
-from panotaichi.kernels.config import KernelConfig
+from panotaichi.kernels.config import BIN_CHUNKS, KernelConfig
 
 
 @functools.lru_cache(maxsize=1)
 def binning_kernels():
-    """(scatter_serial, emit_keys) kernels; integers only, so one compiled pair serves all."""
+    """(chunk_count, chunk_scatter, emit_keys); integers only, so one compiled set serves all."""
     iarr1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
     ivec4 = ti.types.ndarray(dtype=ti.types.vector(4, ti.i32), ndim=1)  # one access per rect
     larr1 = ti.types.ndarray(dtype=ti.i64, ndim=1)
 
     @ti.kernel
-    def scatter_serial(order: iarr1,  # (M,) visible Gaussians front to back
-                       rect: ivec4,  # (N,4) tile rectangles
-                       tiles_x: ti.i32,
-                       cursor: iarr1,  # in/out (T,) next free slot per tile (starts = offsets)
-                       pairs: iarr1):  # out (P,) Gaussian id per pair, sorted by (tile, depth)
-        ti.loop_config(serialize=True)
-        for j in range(order.shape[0]):
-            rc = rect[order[j]]
-            for ty in range(rc[1], rc[3]):
-                for tx in range(rc[0], rc[2]):
-                    t = ty * tiles_x + tx
-                    pairs[cursor[t]] = order[j]
-                    cursor[t] += 1
+    def chunk_count(rect: ivec4,  # (M,) tile rectangles tx0, ty0, tx1, ty1 in depth order
+                    tiles_x: ti.i32,
+                    n_chunks: ti.i32,
+                    counts: iarr1):  # out (C*T,) zeroed: pairs per chunk and tile, chunk-major
+        m = rect.shape[0]
+        n_tiles = counts.shape[0] // n_chunks
+        for c in range(n_chunks):
+            for j in range(c * m // n_chunks, (c + 1) * m // n_chunks):
+                rc = rect[j]
+                for ty in range(rc[1], rc[3]):
+                    for tx in range(rc[0], rc[2]):
+                        t = c * n_tiles + ty * tiles_x + tx
+                        counts[t] = counts[t] + 1  # chunk-private: no atomic needed
+
+    @ti.kernel
+    def chunk_scatter(order: iarr1,  # (M,)
+                      rect: ivec4,  # (M,) in depth order
+                      tiles_x: ti.i32,
+                      n_chunks: ti.i32,
+                      cursor: iarr1,  # in/out (C*T,): next slot of each chunk in each tile
+                      pairs: iarr1):  # out (P,) Gaussian ids sorted by (tile, depth)
+        m = order.shape[0]
+        n_tiles = cursor.shape[0] // n_chunks
+        for c in range(n_chunks):
+            for j in range(c * m // n_chunks, (c + 1) * m // n_chunks):
+                g = order[j]
+                rc = rect[j]
+                for ty in range(rc[1], rc[3]):
+                    for tx in range(rc[0], rc[2]):
+                        t = c * n_tiles + ty * tiles_x + tx
+                        pairs[cursor[t]] = g
+                        cursor[t] = cursor[t] + 1
 
     @ti.kernel
     def emit_keys(order: iarr1,  # (M,) visible Gaussians front to back
                   offsets: iarr1,  # (M,) exclusive prefix sum of their tile counts
-                  rect: ivec4,  # (N,4)
+                  rect: ivec4,  # (N,)
                   tiles_x: ti.i32,
                   keys: larr1,  # out (P,) tile * M + depth rank
                   ids: iarr1):  # out (P,) Gaussian id
@@ -59,43 +81,60 @@ def binning_kernels():
                     ids[k] = g
                     k += 1
 
-    return scatter_serial, emit_keys
+    return chunk_count, chunk_scatter, emit_keys
 
 
-def depth_order(z: torch.Tensor, rect: torch.Tensor) -> torch.Tensor:
+def depth_order(z: torch.Tensor, n_tiles: torch.Tensor) -> torch.Tensor:
     """(M,) int32 ids of the Gaussians that touch a tile, front to back, ties by index.
 
-    z (N,) depths; rect (N,4) int32 tile rectangles (empty where culled).
+    z (N,) depths; n_tiles (N,) tiles each Gaussian touches (0 where culled).
     """
-    touches = (rect[:, 2] > rect[:, 0]) & (rect[:, 3] > rect[:, 1])
-    ids = torch.nonzero(touches).flatten()
-    zs = z[ids]  # all > NEAR > 0 here, so the bit patterns sort like the values
-    bits = zs.view(torch.int32 if zs.dtype == torch.float32 else torch.int64)
-    return ids[torch.sort(bits, stable=True).indices].to(torch.int32)
+    itype = torch.int32 if z.dtype == torch.float32 else torch.int64
+    # Visible Gaussians have z > NEAR > 0, whose bit patterns sort like the values; the others
+    # get the largest key and land at the end, where they are cut off (no compaction pass).
+    visible = n_tiles > 0
+    bits = torch.where(visible, z.view(itype), torch.iinfo(itype).max)
+    order = torch.sort(bits, stable=True).indices[:int(visible.sum())]
+    return order.to(torch.int32)
 
 
-def bin_pairs(cfg: KernelConfig, rect: torch.Tensor, z: torch.Tensor, tile_counts: torch.Tensor,
+def bin_pairs(cfg: KernelConfig, rect: torch.Tensor, z: torch.Tensor, n_tiles_total: int,
               tiles_x: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Sort the Gaussian-tile pairs; returns tile_start (T+1,) int32 and pairs (P,) int32.
 
-    rect (N,4) int32 tile rectangles; z (N,) depths; tile_counts (T,) int32 tile histogram.
-    Must run on the Taichi owner thread.
+    rect (N,4) int32 tile rectangles; z (N,) depths; n_tiles_total = T. Owner thread only.
     """
-    scatter_serial, emit_keys = binning_kernels()
-    tile_start = torch.zeros(tile_counts.shape[0] + 1, dtype=torch.int32, device=z.device)
-    tile_start[1:] = torch.cumsum(tile_counts, 0)
-    n_pairs = int(tile_start[-1])
-    order = depth_order(z, rect)
-    pairs = torch.empty(n_pairs, dtype=torch.int32, device=z.device)
-    if n_pairs == 0:
-        return tile_start, pairs
-    if not cfg.gpu:
-        scatter_serial(order, rect, tiles_x, tile_start[:-1].clone(), pairs)
-        return tile_start, pairs
-    counts = ((rect[:, 2] - rect[:, 0]) * (rect[:, 3] - rect[:, 1]))[order.long()]
-    offsets = (torch.cumsum(counts, 0) - counts).to(torch.int32)
-    keys = torch.empty(n_pairs, dtype=torch.int64, device=z.device)
-    emit_keys(order, offsets, rect, tiles_x, keys, pairs)
-    # Keys are unique (one per Gaussian and tile), so an unstable sort is still deterministic.
-    pairs = pairs[torch.sort(keys).indices]
+    chunk_count, chunk_scatter, emit_keys = binning_kernels()
+    dev = z.device
+    n_tiles = (rect[:, 2] - rect[:, 0]) * (rect[:, 3] - rect[:, 1])
+    order = depth_order(z, n_tiles)
+    if cfg.gpu:
+        counts = n_tiles[order.long()]
+        ends = torch.cumsum(counts, 0)
+        n_pairs = int(ends[-1]) if ends.numel() else 0
+        keys = torch.empty(n_pairs, dtype=torch.int64, device=dev)
+        pairs = torch.empty(n_pairs, dtype=torch.int32, device=dev)
+        if n_pairs:
+            emit_keys(order, (ends - counts).to(torch.int32), rect, tiles_x, keys, pairs)
+        # Keys are unique (one per Gaussian and tile), so an unstable sort is still deterministic.
+        keys, perm = torch.sort(keys)
+        bounds = torch.arange(n_tiles_total + 1, device=dev, dtype=torch.int64) * order.shape[0]
+        tile_start = torch.searchsorted(keys, bounds).to(torch.int32)
+        return tile_start, pairs[perm]
+    n_chunks = max(1, min(BIN_CHUNKS, order.shape[0]))
+    # Gathered once in depth order, so both passes read the rectangles sequentially (reading
+    # rect[order[j]] in each pass was a cache miss per Gaussian: 6 ms of count at 640x480).
+    rect_o = rect[order.long()]
+    counts = torch.zeros(n_chunks * n_tiles_total, dtype=torch.int32, device=dev)
+    if order.numel():
+        chunk_count(rect_o, tiles_x, n_chunks, counts)
+    flat = counts.view(n_chunks, n_tiles_total).T.reshape(-1)  # tile-major: the pairs' order
+    ends = torch.cumsum(flat, 0, dtype=torch.int32)
+    cursor = (ends - flat).view(n_tiles_total, n_chunks).T.contiguous()  # (C,T) chunk-major
+    tile_start = torch.zeros(n_tiles_total + 1, dtype=torch.int32, device=dev)
+    tile_start[:-1] = cursor[0]
+    tile_start[-1] = int(ends[-1])
+    pairs = torch.empty(int(ends[-1]), dtype=torch.int32, device=dev)
+    if pairs.numel():
+        chunk_scatter(order, rect_o, tiles_x, n_chunks, cursor.view(-1), pairs)
     return tile_start, pairs

@@ -32,6 +32,10 @@ BSTATE = 8  # per layer and pixel, backward: T, suffix, dvalue0..2, dalpha, ddep
 # below 2^24); NOT_STOPPED marks a pixel that never stopped. Tiles may hold fewer pairs than this.
 NOT_STOPPED = float(2**24)
 
+# Chunks of the CPU counting sort by tile (binning.py): enough to keep 2-16 threads busy and
+# balanced, few enough that the (chunks x tiles) count table stays small.
+BIN_CHUNKS = 32
+
 TILE = 16  # tile side in pixels: 256 threads per GPU block, a 1 KiB float plane per CPU tile
 LAYERS = ("both", "color", "semantic")
 

@@ -29,7 +29,6 @@ def project_kernels(cfg: KernelConfig):
     # (each scalar ndarray access re-derives its address; measured 10x slower in inner loops).
     gvec = ti.types.ndarray(dtype=ti.types.vector(GDATA, real), ndim=2)
     ovec = ti.types.ndarray(dtype=ti.types.vector(GOUT, real), ndim=2)
-    iarr1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
     ivec4 = ti.types.ndarray(dtype=ti.types.vector(4, ti.i32), ndim=1)
     n_layers = int(cfg.color) + int(cfg.semantic)
     tile = cfg.tile
@@ -40,10 +39,8 @@ def project_kernels(cfg: KernelConfig):
                 opacity: arr2,  # (L,N) opacities per layer
                 vals: arr3,  # (L,N,3) rgb / sem per layer
                 fx: real, fy: real, cx: real, cy: real, width: ti.i32, height: ti.i32,
-                tiles_x: ti.i32,
                 gdata: gvec,  # out (L,N) records u, v, z, r2d, cull, o, c0, c1, c2
-                rect: ivec4,  # out (N,4) tile rectangle tx0, ty0, tx1, ty1 (exclusive ends)
-                tile_counts: iarr1):  # in/out (T,) zeroed: Gaussians per tile (histogram)
+                rect: ivec4):  # out (N,4) tile rectangle tx0, ty0, tx1, ty1 (exclusive ends)
         f = 0.5 * (fx + fy)
         for i in range(means.shape[0]):
             z = means[i, 2]
@@ -74,9 +71,6 @@ def project_kernels(cfg: KernelConfig):
                     tx0, tx1 = c0 // tile, c1 // tile + 1
                     ty0, ty1 = r0 // tile, r1 // tile + 1
             rect[i] = ti.Vector([tx0, ty0, tx1, ty1])
-            for ty in range(ty0, ty1):
-                for tx in range(tx0, tx1):
-                    ti.atomic_add(tile_counts[ty * tiles_x + tx], 1)
 
     @ti.kernel
     def backward(means: arr2,  # (N,3)

@@ -80,6 +80,7 @@ def raster_kernels(cfg: KernelConfig):
     arr3 = ti.types.ndarray(dtype=real, ndim=3)
     arr4 = ti.types.ndarray(dtype=real, ndim=4)
     iarr1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
+    ivec4 = ti.types.ndarray(dtype=ti.types.vector(4, ti.i32), ndim=1)
     n_layers = int(cfg.color) + int(cfg.semantic)
     has_depth = cfg.color  # slot 0 is the colour layer exactly when it is rendered
     tile, gpu, appearance = cfg.tile, cfg.gpu, cfg.grad_appearance
@@ -160,18 +161,22 @@ def raster_kernels(cfg: KernelConfig):
                         state[l, py, px] = st
 
     @ti.func
-    def pair_grad(bs, gd, e, oe, a, dx, dy, inv, ir, acc):
+    def pair_grad(bs, gd, e, oe, a, dx, dy, acc, depth: ti.template()):
         """One pair's backward: updates the pixel state bs (T, suffix) and the Gaussian's
-        gradient record acc (du, dv, dz, dr2d, do, dc0..2). a = min(0.99, oe), oe = o e,
-        inv = 1/(2 r2d^2), ir = 1/r2d (reciprocals hoisted out of the pixel loop)."""
+        gradient record acc (du, dv, dz, dr2d, do, dc0..2). a = min(0.99, oe), oe = o e.
+        acc[0], acc[1], acc[3] collect the geometric terms without their per-Gaussian factors
+        2 inv and 2 inv / r2d, which `finish` applies once per record, not once per pair.
+        depth: the layer renders depth (its values include z)."""
         i1a = 1.0 / (1.0 - a)
         tt = bs[0] * i1a  # T in front of this Gaussian, undoing its (1 - a)
         w = a * tt
-        gc = bs[2] * gd[6] + bs[3] * gd[7] + bs[4] * gd[8] + bs[5] + bs[6] * gd[2]
+        gc = bs[2] * gd[6] + bs[3] * gd[7] + bs[4] * gd[8] + bs[5]
+        if ti.static(depth):
+            gc += bs[6] * gd[2]
+            acc[2] += bs[6] * w
         d_a = tt * gc - bs[1] * i1a  # the later Gaussians' share shrinks with (1 - a)
         bs[1] += gc * w
         bs[0] = tt
-        acc[2] += bs[6] * w
         if ti.static(appearance):
             acc[5] += bs[2] * w
             acc[6] += bs[3] * w
@@ -179,11 +184,19 @@ def raster_kernels(cfg: KernelConfig):
         if oe < ALPHA_MAX:  # a clamped alpha has no gradient
             if ti.static(appearance):
                 acc[4] += d_a * e
-            q = d_a * a * 2.0 * inv  # dL/d(exponent) times d(exponent)/d(dx) / dx
+            q = d_a * a  # dL/d(exponent); the exponent is -(dx^2 + dy^2) inv
             acc[0] += q * dx
             acc[1] += q * dy
-            acc[3] += q * (dx * dx + dy * dy) * ir
+            acc[3] += q * (dx * dx + dy * dy)
         return bs, acc
+
+    @ti.func
+    def finish(acc, inv, r):
+        """Apply d(exponent)/du = 2 inv dx, d/dv = 2 inv dy, d/dr2d = 2 inv d^2 / r2d."""
+        acc[0] *= 2.0 * inv
+        acc[1] *= 2.0 * inv
+        acc[3] *= 2.0 * inv / r
+        return acc
 
     @ti.func
     def pixel_bstate(state: ti.template(), g_vals: ti.template(), g_alpha: ti.template(),
@@ -206,6 +219,7 @@ def raster_kernels(cfg: KernelConfig):
                  g_vals: arr4,  # (L,H,W,3) dL/d rendered values
                  g_alpha: arr3,  # (L,H,W) dL/d alpha
                  g_depth: arr2,  # (H,W) dL/d depth (ignored without the colour layer)
+                 rect: ivec4,  # (N,4) tile rectangles from project
                  bstate: bvec,  # scratch (L,H,W) (CPU path)
                  g_out: ovec):  # out (L,N) zeroed
         if ti.static(not gpu):
@@ -222,7 +236,7 @@ def raster_kernels(cfg: KernelConfig):
                     for l in ti.static(range(n_layers)):
                         gd = gdata[l, g]
                         if gd[4] > 0:
-                            u, v, o, ir = gd[0], gd[1], gd[5], 1.0 / gd[3]
+                            u, v, o = gd[0], gd[1], gd[5]
                             acc = ti.Vector([0.0] * GOUT, dt=real)
                             inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey, qy, m = _box(
                                 x0, x1, y0, y1, u, v, gd[4], gd[3])
@@ -235,10 +249,16 @@ def raster_kernels(cfg: KernelConfig):
                                         bs = bstate[l, py, px]
                                         if kl < bs[7]:
                                             bs, acc = pair_grad(bs, gd, e, o * e, a, px - u,
-                                                                py - v, inv, ir, acc)
+                                                                py - v, acc,
+                                                                ti.static(l == 0 and has_depth))
                                             bstate[l, py, px] = bs
                                 ey, qy = ey * qy, qy * m
-                            g_out[l, g] += acc  # one atomic add per Gaussian and tile
+                            acc = finish(acc, inv, gd[3])
+                            rc = rect[g]
+                            if (rc[2] - rc[0]) * (rc[3] - rc[1]) == 1:
+                                g_out[l, g] = acc  # no other tile has it: a plain store
+                            else:
+                                g_out[l, g] += acc  # one atomic add per Gaussian and tile
         else:
             ti.loop_config(block_dim=block)
             for idx in range((tile_start.shape[0] - 1) * block):
@@ -258,8 +278,8 @@ def raster_kernels(cfg: KernelConfig):
                                 a = ti.min(ALPHA_MAX, gd[5] * e)
                                 if a >= ALPHA_MIN:
                                     acc = ti.Vector([0.0] * GOUT, dt=real)
-                                    bs, acc = pair_grad(bs, gd, e, gd[5] * e, a, dx, dy, inv,
-                                                        1.0 / gd[3], acc)
-                                    g_out[l, g] += acc
+                                    bs, acc = pair_grad(bs, gd, e, gd[5] * e, a, dx, dy, acc,
+                                                        ti.static(l == 0 and has_depth))
+                                    g_out[l, g] += finish(acc, inv, gd[3])
 
     return forward, backward
