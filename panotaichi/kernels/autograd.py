@@ -3,6 +3,13 @@
 Forward and backward each run as one job on the Taichi owner thread (`backend.launch`), since
 autograd may call backward from its own thread. Tensors reach the kernels contiguous, detached
 and in the dtype of means_cam (float32, or float64 for gradcheck: a separate compiled set).
+
+Pose gradients come from torch autograd through means_cam = R(q) m + t: no fused kernel. Measured
+with tools/profile.py (pose_autograd_ms), that product and its backward cost 1.3-2 ms for the
+76.8k Gaussians of a 320x240 first frame against ~90 ms CPU for the colour-layer render and its
+backward, so a fused pose kernel could save at most ~2%.
+Work that a call does not need is compiled out: the layer not rendered, and (when none of rgb,
+opacity, sem, sem_opacity requires grad, as in tracking) the appearance gradients.
 """
 
 from __future__ import annotations
@@ -100,8 +107,9 @@ class _Render(torch.autograd.Function):
             ([(sem, sem_radius, sem_opacity)] if cfg.semantic else [])
         dt = means.dtype
 
-        def stack(i):  # (L,...) detached, contiguous, in the kernels' dtype
-            return torch.stack([lay[i].detach().to(dt) for lay in layers]).contiguous()
+        def stack(i):  # (L,...) detached, contiguous, in the kernels' dtype; a view for L = 1
+            parts = [lay[i].detach().to(dt) for lay in layers]
+            return (parts[0][None] if len(parts) == 1 else torch.stack(parts)).contiguous()
 
         means_d = means.detach().contiguous()
         vals_l, radius_l, opac_l = stack(0), stack(1), stack(2)

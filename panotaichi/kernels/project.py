@@ -24,7 +24,8 @@ def project_kernels(cfg: KernelConfig):
     """(forward, backward) projection kernels compiled for `cfg`."""
     real = real_type(cfg)
     arr2 = ti.types.ndarray(dtype=real, ndim=2)
-    arr3 = ti.types.ndarray(dtype=real, ndim=3)
+    v3arr1 = ti.types.ndarray(dtype=ti.types.vector(3, real), ndim=1)
+    v3arr2 = ti.types.ndarray(dtype=ti.types.vector(3, real), ndim=2)
     # Per-Gaussian records are vectors: one ndarray access per record instead of one per scalar
     # (each scalar ndarray access re-derives its address; measured 10x slower in inner loops).
     gvec = ti.types.ndarray(dtype=ti.types.vector(GDATA, real), ndim=2)
@@ -34,18 +35,19 @@ def project_kernels(cfg: KernelConfig):
     tile = cfg.tile
 
     @ti.kernel
-    def forward(means: arr2,  # (N,3) camera-frame centres
+    def forward(means: v3arr1,  # (N,3) camera-frame centres
                 radius: arr2,  # (L,N) world radii per layer
                 opacity: arr2,  # (L,N) opacities per layer
-                vals: arr3,  # (L,N,3) rgb / sem per layer
+                vals: v3arr2,  # (L,N,3) rgb / sem per layer
                 fx: real, fy: real, cx: real, cy: real, width: ti.i32, height: ti.i32,
                 gdata: gvec,  # out (L,N) records u, v, z, r2d, cull, o, c0, c1, c2
                 rect: ivec4):  # out (N,4) tile rectangle tx0, ty0, tx1, ty1 (exclusive ends)
         f = 0.5 * (fx + fy)
         for i in range(means.shape[0]):
-            z = means[i, 2]
-            u = fx * means[i, 0] / z + cx
-            v = fy * means[i, 1] / z + cy
+            m = means[i]
+            z = m[2]
+            u = fx * m[0] / z + cx
+            v = fy * m[1] / z + cy
             reach = ti.cast(0.0, real)
             for l in ti.static(range(n_layers)):
                 rs = f * radius[l, i] / z
@@ -55,8 +57,8 @@ def project_kernels(cfg: KernelConfig):
                 if z > NEAR and o >= ALPHA_MIN and rs > 0:
                     lg = ti.log(o) + LOG_255
                     c = rs * ti.sqrt(2.0 * ti.max(lg, 0.0)) * (1.0 + CULL_MARGIN) + CULL_PAD
-                gdata[l, i] = ti.Vector([u, v, z, rs, c, o, vals[l, i, 0], vals[l, i, 1],
-                                         vals[l, i, 2]], dt=real)
+                col = vals[l, i]
+                gdata[l, i] = ti.Vector([u, v, z, rs, c, o, col[0], col[1], col[2]], dt=real)
                 reach = ti.max(reach, c)
             tx0, ty0, tx1, ty1 = 0, 0, 0, 0
             if reach > 0:
@@ -73,15 +75,16 @@ def project_kernels(cfg: KernelConfig):
             rect[i] = ti.Vector([tx0, ty0, tx1, ty1])
 
     @ti.kernel
-    def backward(means: arr2,  # (N,3)
+    def backward(means: v3arr1,  # (N,3)
                  radius: arr2,  # (L,N)
                  fx: real, fy: real,
                  g_out: ovec,  # (L,N) screen-space grads du, dv, dz, dr2d, do, dc0, dc1, dc2
-                 g_means: arr2,  # out (N,3)
-                 g_radius: arr2):  # out (L,N)
+                 g_means: v3arr1,  # out (N,3) zeroed
+                 g_radius: arr2):  # out (L,N) zeroed
         f = 0.5 * (fx + fy)
         for i in range(means.shape[0]):
-            z = means[i, 2]
+            m = means[i]
+            z = m[2]
             if z > NEAR:  # culled Gaussians have zero gradients; skip their 1/z
                 iz = 1.0 / z
                 gu, gv, gz = ti.cast(0.0, real), ti.cast(0.0, real), ti.cast(0.0, real)
@@ -91,9 +94,7 @@ def project_kernels(cfg: KernelConfig):
                     gv += gl[1]
                     gz += gl[2] - gl[3] * f * radius[l, i] * iz * iz
                     g_radius[l, i] = gl[3] * f * iz
-                gz -= (gu * fx * means[i, 0] + gv * fy * means[i, 1]) * iz * iz
-                g_means[i, 0] = gu * fx * iz
-                g_means[i, 1] = gv * fy * iz
-                g_means[i, 2] = gz
+                gz -= (gu * fx * m[0] + gv * fy * m[1]) * iz * iz
+                g_means[i] = ti.Vector([gu * fx * iz, gv * fy * iz, gz], dt=real)
 
     return forward, backward
