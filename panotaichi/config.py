@@ -55,6 +55,7 @@ class TrackingConfig:
     early_stop_rel_tol: float = 1e-4
     lr_decay: float = 0.5  # after `early_stop_patience` steps without gain: restart at the best pose, lr x this
     max_lr_decays: int = 3  # plateaus handled by a decay; the next one stops (early_stop) or steps on
+    normalize_by_silhouette: bool = True  # compare depth/alpha, colour/alpha (unbiased where alpha < 1)
     use_gt_poses: bool = False  # mapping-only run on the dataset's poses (--gt-poses)
 
 
@@ -73,6 +74,7 @@ class MappingConfig:
     color_weight: float = 0.5
     depth_weight: float = 1.0
     lr_means: float = 1e-4
+    lr_means_reference_focal: float = 600.0  # lr_means is for this focal length, scaled by it / f; 0 = as is
     lr_colors: float = 2.5e-3
     lr_log_radius: float = 1e-3
     lr_opacity: float = 5e-2

@@ -29,10 +29,18 @@ def prune_mask(gmap: GaussianMap, cfg: MappingConfig, max_radius: float) -> torc
         return (opacity >= cfg.prune_opacity) & (radius <= max_radius)
 
 
-def _optimizer(gmap: GaussianMap, cfg: MappingConfig, state: dict | None = None,
+def means_lr(cfg: MappingConfig, intr: Intrinsics) -> float:
+    """lr_means holds at focal length lr_means_reference_focal; a centre's step should be a fixed
+    share of a pixel's footprint (depth / f), so it grows as the focal length shrinks."""
+    if cfg.lr_means_reference_focal <= 0:
+        return cfg.lr_means
+    return cfg.lr_means * cfg.lr_means_reference_focal / (0.5 * (intr.fx + intr.fy))
+
+
+def _optimizer(gmap: GaussianMap, cfg: MappingConfig, lr_means: float, state: dict | None = None,
                keep: torch.Tensor | None = None) -> torch.optim.Adam:
     """Adam over the map's geometry leaves; carries Adam's moments over a pruning when given."""
-    lrs = {"means": cfg.lr_means, "colors": cfg.lr_colors, "log_radius": cfg.lr_log_radius,
+    lrs = {"means": lr_means, "colors": cfg.lr_colors, "log_radius": cfg.lr_log_radius,
            "opacity_logit": cfg.lr_opacity}
     params = gmap.geometry_params()
     opt = torch.optim.Adam([{"params": [params[k]], "lr": lrs[k], "name": k} for k in GEOMETRY_FIELDS])
@@ -59,7 +67,8 @@ def map_window(gmap: GaussianMap, window: list[View], intr: Intrinsics, cfg: Map
     pruned = 0
     if gmap.n == 0 or not window or cfg.iterations <= 0:
         return 0.0, 0, 0
-    opt = _optimizer(gmap, cfg)
+    lr_means = means_lr(cfg, intr)
+    opt = _optimizer(gmap, cfg, lr_means)
     losses = []
     for it in range(1, cfg.iterations + 1):
         view = window[int(torch.randint(len(window), (1,), generator=generator))]
@@ -77,6 +86,6 @@ def map_window(gmap: GaussianMap, window: list[View], intr: Intrinsics, cfg: Map
                 pruned += gmap.keep(keep)
                 if gmap.n == 0:
                     break
-                opt = _optimizer(gmap, cfg, moments, keep)
+                opt = _optimizer(gmap, cfg, lr_means, moments, keep)
     tail = losses[-min(len(losses), 10):]
     return sum(tail) / len(tail), it, pruned

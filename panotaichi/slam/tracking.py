@@ -39,10 +39,20 @@ def render_snapshot(snap: MapSnapshot, means_cam: torch.Tensor, intr: Intrinsics
 
 
 def tracking_loss(out, view: View, cfg: TrackingConfig) -> torch.Tensor:
-    """L1 depth + color_weight * L1 colour over pixels with depth and silhouette > threshold."""
+    """L1 depth + color_weight * L1 colour over pixels with depth and silhouette > threshold
+    (infinite when no pixel qualifies: the map does not see this view).
+
+    With normalize_by_silhouette, depth and colour are divided by the silhouette first: at a
+    silhouette of 0.99 the raw rendered depth is 1% short (3 cm at 3 m), which otherwise biases
+    the pose along the viewing direction."""
     mask = (view.depth > 0) & (out.alpha.detach() > cfg.silhouette_threshold)
-    return (masked_l1(out.depth, view.depth, mask)
-            + cfg.color_weight * masked_l1(out.color, view.color, mask))
+    if not bool(mask.any()):
+        return out.depth.new_tensor(math.inf)
+    depth, color = out.depth, out.color
+    if cfg.normalize_by_silhouette:  # the rendered values are short of 1 - alpha of the true ones
+        a = out.alpha.clamp(min=1e-6)
+        depth, color = depth / a, color / a[..., None]
+    return masked_l1(depth, view.depth, mask) + cfg.color_weight * masked_l1(color, view.color, mask)
 
 
 def track_frame(snap: MapSnapshot, view: View, init_c2w: np.ndarray, intr: Intrinsics,
