@@ -139,6 +139,7 @@ class RecordConfig:
     connect: str = ""  # address of a running viewer; empty = none
     mcap: str = ""  # also write an MCAP here
     jpeg_quality: int = 90  # colour images in the .rrd as JPEG; 0 = raw
+    map_points_max: int = 200_000  # Gaussian centres logged at most (every k-th beyond)
 
 
 @dataclass(frozen=True)

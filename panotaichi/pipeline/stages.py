@@ -144,13 +144,14 @@ class RecordingStage:
     name = "recording"
 
     def __init__(self, core, lifter, trajectory: Trajectory, recorder: RerunRecorder | None,
-                 mcap=None, map_points_every: int = 10, progress=None):
+                 mcap=None, map_points_every: int = 10, map_points_max: int = 200_000, progress=None):
         self.core = core
         self.lifter = lifter
         self.trajectory = trajectory
         self.recorder = recorder
         self.mcap = mcap
         self.map_points_every = max(0, map_points_every)
+        self.map_points_max = max(1, map_points_max)
         self.progress = progress
         self.ate_pairs: list[tuple[np.ndarray, np.ndarray]] = []  # (estimated, true) positions (3,)
         self.seconds: dict[str, list[float]] = {}  # stage -> seconds per frame
@@ -182,7 +183,6 @@ class RecordingStage:
         for st, s in frame.extras.get("seconds", {}).items():
             self.seconds.setdefault(st, []).append(s)
             scalars[f"time/{st}_ms"] = s * 1000.0
-        self.trajectory.append(frame, pose)
         if frame.pose_gt is not None:
             # Over this session's frames with ground truth (the pairs of a resumed run start here).
             self.ate_pairs.append((pose[:3, 3], np.asarray(frame.pose_gt)[:3, 3]))
@@ -196,7 +196,8 @@ class RecordingStage:
         points = None
         if self.map_points_every and frame.index % self.map_points_every == 0:
             snap = self.core.gmap.snapshot()
-            points = (to_numpy(snap.means), to_numpy(snap.colors))
+            step = max(1, -(-len(snap.means) // self.map_points_max))  # every step-th, at most the cap
+            points = (to_numpy(snap.means[::step]), to_numpy(snap.colors[::step]))
         if self.recorder is not None:
             self.recorder.log_frame(FrameLog(
                 index=frame.index, color=frame.color, depth=frame.depth, pose=pose, render_color=color,
@@ -205,6 +206,7 @@ class RecordingStage:
                 map_points=points))
         if self.mcap is not None:
             self.mcap.write_frame(frame.timestamp, frame.color, frame.depth, pose, color)
+        self.trajectory.append(frame, pose)  # last: a frame in trajectory.txt is in the recording too
         if self.progress is not None:
             post = {"loss": f"{tr.loss:.4f}" if tr is not None else "-"}
             if self.ate_cm is not None:
