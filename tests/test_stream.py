@@ -146,3 +146,18 @@ def test_help_explains_every_option(capsys):
 def test_missing_scene_is_one_line_error(tmp_path, capsys):
     assert main(["stream", str(tmp_path / "nope"), "--out", str(tmp_path / "r")]) == 2
     assert "scene not found" in capsys.readouterr().err
+
+
+def test_options_map_to_config(scene, tmp_path):
+    from panotaichi.cli import build_parser
+    from panotaichi.commands.stream import build_config
+    from panotaichi.config import PRESETS
+
+    args = build_parser().parse_args(["stream", str(scene), "--gt-poses", "--no-panoptic", "--sequential",
+                                      "--connect", "--mcap", "x.mcap", "--eval-every", "3", "--size", "32x24",
+                                      "--set", "pipeline.queue_size=5"])
+    cfg = build_config(args)
+    assert cfg.tracking.use_gt_poses and not cfg.panoptic.enabled and cfg.pipeline.sequential
+    assert cfg.record.connect == "127.0.0.1:9876" and cfg.record.mcap == "x.mcap" and cfg.eval.eval_every == 3
+    assert cfg.reader.size == "32x24" and cfg.pipeline.queue_size == 5
+    assert cfg.mapping.iterations == PRESETS["replica"]["mapping"]["iterations"]  # the detected layout's preset
