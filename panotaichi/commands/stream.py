@@ -33,7 +33,10 @@ stage; the trajectory so far, a checkpoint and a complete .rrd are written befor
 (exit code 130 for Ctrl-C). Scenes without pseudo-labels (panoptic_pred/) run geometry only.
 
 Configuration: defaults < the dataset preset (the detected layout) < --config FILE < --set and
-the options below."""
+the options below. Every field is listed in a run's config.toml; those of the pipeline:
+pipeline.queue_size (frames between two stages), pipeline.checkpoint_every (frames),
+pipeline.overlap (false: tracking waits for the previous frame's mapping), record.map_points_every,
+record.map_points_max, record.jpeg_quality."""
 
 
 def add_parser(subparsers) -> None:
