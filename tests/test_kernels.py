@@ -92,6 +92,13 @@ def test_zero_gaussians(pixel_threads):
 
 
 @pytest.mark.parametrize("pixel_threads", PATHS)
+def test_all_culled(pixel_threads):
+    tensors, K = make_scene(50, seed=18, z=(-2.0, 0.01))  # behind or on the near plane
+    out, _ = assert_forward_matches(tensors, K, 12, 9, pixel_threads)
+    assert float(out.alpha.abs().max()) == 0.0
+
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
 def test_one_by_one_image(pixel_threads):
     tensors, K = make_scene(200, seed=5, spread=0.05)
     K = torch.tensor([[30.0, 0.0, 0.0], [0.0, 30.0, 0.0], [0.0, 0.0, 1.0]])

@@ -52,6 +52,15 @@ def test_grads_near_plane_and_off_screen(pixel_threads):
 
 
 @pytest.mark.parametrize("pixel_threads", PATHS)
+def test_grads_without_gaussians(pixel_threads):
+    for n in (0, 5):  # none at all, and five that are all culled (behind the camera)
+        tensors, K = make_scene(n, seed=19, z=(-2.0, -0.5))
+        got = grads(render, tensors, K, 10, 6, pixel_threads=pixel_threads)
+        for name, t, g in zip(NAMES, tensors + [K], got):
+            assert g is not None and g.shape == t.shape and float(g.abs().sum()) == 0.0, name
+
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
 def test_gradcheck_float64(pixel_threads):
     # Opacities below 0.99/1.0 keep alpha off its clamp; radii large enough to span pixels.
     tensors, K = make_scene(10, seed=14, dtype=torch.float64, radius=(0.1, 0.3),
