@@ -5,9 +5,9 @@ autograd may call backward from its own thread. Tensors reach the kernels contig
 and in the dtype of means_cam (float32, or float64 for gradcheck: a separate compiled set).
 
 Pose gradients come from torch autograd through means_cam = R(q) m + t: no fused kernel. Measured
-with tools/profile.py (pose_autograd_ms), that product and its backward cost 1.3-2 ms for the
-76.8k Gaussians of a 320x240 first frame against ~90 ms CPU for the colour-layer render and its
-backward, so a fused pose kernel could save at most ~2%.
+with tools/profile.py (pose_autograd_ms), that product and its backward cost 1.6-2.3 ms for the
+76.8k Gaussians of a 320x240 first frame against 58-92 ms CPU for the colour-layer render and
+its backward on the shared 2-core machine, so a fused pose kernel could save at most 2-4%.
 Work that a call does not need is compiled out: the layer not rendered, and (when none of rgb,
 opacity, sem, sem_opacity requires grad, as in tracking) the appearance gradients.
 """

@@ -36,6 +36,7 @@ def binning_kernels():
                     counts: iarr1):  # out (C*T,) zeroed: pairs per chunk and tile, chunk-major
         m = rect.shape[0]
         n_tiles = counts.shape[0] // n_chunks
+        ti.loop_config(block_dim=1)  # one chunk per CPU task
         for c in range(n_chunks):
             for j in range(c * m // n_chunks, (c + 1) * m // n_chunks):
                 rc = rect[j]
@@ -53,6 +54,7 @@ def binning_kernels():
                       pairs: iarr1):  # out (P,) Gaussian ids sorted by (tile, depth)
         m = order.shape[0]
         n_tiles = cursor.shape[0] // n_chunks
+        ti.loop_config(block_dim=1)  # one chunk per CPU task
         for c in range(n_chunks):
             for j in range(c * m // n_chunks, (c + 1) * m // n_chunks):
                 g = order[j]

@@ -37,7 +37,7 @@ NOT_STOPPED = float(2**24)
 BIN_CHUNKS = 32
 
 TILE = 16  # tile side in pixels: 256 threads per GPU block, a 1 KiB float plane per CPU tile
-LAYERS = ("both", "color", "semantic")
+LAYERS = ("both", "color", "semantic")  # values of render(..., layers=)
 
 
 @dataclass(frozen=True)
@@ -46,8 +46,9 @@ class KernelConfig:
 
     dtype: "f32" or "f64" (float64 is for gradcheck). gpu: the per-pixel SIMT path instead of the
     CPU per-Gaussian path. color / semantic: which layers are rendered (the other is compiled out).
-    grad_appearance: backward also writes rgb/opacity/sem/sem_opacity/radius gradients; tracking
-    needs only the geometric ones (u, v, z), so it compiles them out.
+    grad_appearance: backward also accumulates the rgb/opacity/sem/sem_opacity gradients;
+    tracking needs only the geometric ones (u, v, z, r2d), so it compiles them out.
+    tile: tile side in pixels (tile*tile threads per GPU block).
     """
 
     dtype: str = "f32"
@@ -57,10 +58,3 @@ class KernelConfig:
     grad_appearance: bool = True
     tile: int = TILE
 
-
-@dataclass(frozen=True)
-class RenderOptions:
-    """Keyword options of `render`. layers: "both" | "color" | "semantic"."""
-
-    layers: str = "both"
-    tile: int = TILE

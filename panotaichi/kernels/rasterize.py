@@ -104,6 +104,7 @@ def raster_kernels(cfg: KernelConfig):
                 width: ti.i32, height: ti.i32, tiles_x: ti.i32,
                 state: fvec):  # out (L,H,W)
         if ti.static(not gpu):
+            ti.loop_config(block_dim=1)  # one tile per CPU task: tiles are heavy and uneven
             for t in range(tile_start.shape[0] - 1):
                 x0, y0 = (t % tiles_x) * tile, (t // tiles_x) * tile
                 x1, y1 = ti.min(x0 + tile, width), ti.min(y0 + tile, height)
@@ -223,6 +224,7 @@ def raster_kernels(cfg: KernelConfig):
                  bstate: bvec,  # scratch (L,H,W) (CPU path)
                  g_out: ovec):  # out (L,N) zeroed
         if ti.static(not gpu):
+            ti.loop_config(block_dim=1)  # one tile per CPU task: tiles are heavy and uneven
             for t in range(tile_start.shape[0] - 1):
                 x0, y0 = (t % tiles_x) * tile, (t // tiles_x) * tile
                 x1, y1 = ti.min(x0 + tile, width), ti.min(y0 + tile, height)
