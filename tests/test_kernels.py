@@ -5,7 +5,10 @@ import threading
 import pytest
 import torch
 
+from panotaichi import backend
 from panotaichi.kernels import reference, render, render_dense
+from panotaichi.kernels.autograd import _forward_job
+from panotaichi.kernels.config import NOT_STOPPED, KernelConfig
 
 FIELDS = ("color", "depth", "alpha", "semantic", "semantic_alpha")
 PATHS = [False, True]  # the CPU per-Gaussian kernels, the GPU per-pixel kernels (on the CPU)
@@ -112,6 +115,28 @@ def test_early_termination(pixel_threads, monkeypatch):
     tensors, K = make_scene(200, seed=6, radius=(0.3, 0.8), opacity=(0.9, 1.0), spread=0.4)
     assert_forward_matches(tensors, K, 29, 23, pixel_threads)
     assert_stopping_fires(tensors, K, 29, 23, monkeypatch)
+
+
+def opaque_wall_scene(dtype=torch.float32):
+    """Large opaque Gaussians in front of random ones: every pixel stops, whole tiles finish
+    early, and the Gaussians behind must not contribute (or receive gradients)."""
+    back, K = make_scene(200, seed=20, z=(2.0, 3.0), dtype=dtype)
+    wall, _ = make_scene(120, seed=21, z=(0.5, 0.6), radius=(0.2, 0.3), opacity=(0.95, 0.99),
+                         spread=0.7, dtype=dtype)
+    return [torch.cat([a, b]) for a, b in zip(back, wall)], K
+
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
+def test_opaque_wall(pixel_threads):
+    tensors, K = opaque_wall_scene()
+    assert_forward_matches(tensors, K, 36, 26, pixel_threads)
+    cfg = KernelConfig(gpu=pixel_threads)
+    means, rgb, radius, opacity, sem, sem_radius, sem_opacity = tensors
+    k4 = [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]
+    state, _ = backend.launch(_forward_job, cfg, means, torch.stack([radius, sem_radius]),
+                              torch.stack([opacity, sem_opacity]), torch.stack([rgb, sem]), k4,
+                              36, 26)
+    assert bool((state[..., 6] < NOT_STOPPED).all())  # every pixel of both layers stopped
 
 
 @pytest.mark.parametrize("pixel_threads", PATHS)

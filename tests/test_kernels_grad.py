@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from panotaichi.kernels import render, render_dense
-from tests.test_kernels import PATHS, assert_stopping_fires, make_scene
+from tests.test_kernels import PATHS, assert_stopping_fires, make_scene, opaque_wall_scene
 
 NAMES = ("means_cam", "rgb", "radius", "opacity", "sem", "sem_radius", "sem_opacity", "K")
 
@@ -43,6 +43,12 @@ def test_grads_match_twin_early_termination(pixel_threads, monkeypatch):
                             dtype=torch.float64)
     assert_stopping_fires(tensors, K, 29, 23, monkeypatch)
     assert_grads_match(tensors, K, 29, 23, pixel_threads)
+
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
+def test_grads_match_twin_opaque_wall(pixel_threads):
+    tensors, K = opaque_wall_scene(torch.float64)
+    assert_grads_match(tensors, K, 36, 26, pixel_threads)
 
 
 @pytest.mark.parametrize("pixel_threads", PATHS)

@@ -108,10 +108,13 @@ def raster_kernels(cfg: KernelConfig):
             for t in range(tile_start.shape[0] - 1):
                 x0, y0 = (t % tiles_x) * tile, (t // tiles_x) * tile
                 x1, y1 = ti.min(x0 + tile, width), ti.min(y0 + tile, height)
-                start = tile_start[t]
+                start, end = tile_start[t], tile_start[t + 1]
                 for l, py, px in ti.ndrange(n_layers, (y0, y1), (x0, x1)):
                     state[l, py, px] = fresh_state()
-                for k in range(start, tile_start[t + 1]):
+                # The tile is finished once every pixel of every layer has stopped (opaque maps).
+                n_open = n_layers * (x1 - x0) * (y1 - y0)
+                k = start
+                while k < end and n_open > 0:
                     g = pairs[k]
                     kl = ti.cast(k - start, real)
                     for l in ti.static(range(n_layers)):
@@ -132,11 +135,13 @@ def raster_kernels(cfg: KernelConfig):
                                             tn = st[0] * (1.0 - a)
                                             if tn < T_MIN:
                                                 st[6] = kl
+                                                n_open -= 1
                                             else:
                                                 st += (a * st[0]) * add
                                                 st[0] = tn
                                             state[l, py, px] = st
                                 ey, qy = ey * qy, qy * m
+                    k += 1
         else:
             ti.loop_config(block_dim=block)
             for idx in range((tile_start.shape[0] - 1) * block):
@@ -229,10 +234,13 @@ def raster_kernels(cfg: KernelConfig):
                 x0, y0 = (t % tiles_x) * tile, (t // tiles_x) * tile
                 x1, y1 = ti.min(x0 + tile, width), ti.min(y0 + tile, height)
                 start, end = tile_start[t], tile_start[t + 1]
+                n_live = 0  # pairs in front of the deepest stop: later ones touch no pixel
                 for l, py, px in ti.ndrange(n_layers, (y0, y1), (x0, x1)):
-                    bstate[l, py, px] = pixel_bstate(state, g_vals, g_alpha, g_depth, l, py, px)
-                for kk in range(end - start):
-                    k = end - 1 - kk  # back to front
+                    bs = pixel_bstate(state, g_vals, g_alpha, g_depth, l, py, px)
+                    bstate[l, py, px] = bs
+                    n_live = ti.max(n_live, ti.min(ti.cast(bs[7], ti.i32), end - start))
+                for kk in range(n_live):
+                    k = start + n_live - 1 - kk  # back to front
                     g = pairs[k]
                     kl = ti.cast(k - start, real)
                     for l in ti.static(range(n_layers)):
