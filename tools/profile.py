@@ -180,7 +180,11 @@ def main(argv=None) -> int:
     if bad:
         print(f"error: unknown case(s) {bad}; choose from {list(CASES)}", file=sys.stderr)
         return 2
-    backend.init(arch=args.arch)
+    try:
+        backend.init(arch=args.arch)
+    except RuntimeError as e:  # e.g. --arch cuda on a machine without an NVIDIA GPU
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     device = backend.torch_device()
     for name in names:
         row = profile_case(name, args.runs, args.layers, args.grads, device)
