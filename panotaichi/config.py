@@ -56,6 +56,8 @@ class TrackingConfig:
     lr_decay: float = 0.5  # after `early_stop_patience` steps without gain: restart at the best pose, lr x this
     max_lr_decays: int = 3  # plateaus handled by a decay; the next one stops (early_stop) or steps on
     normalize_by_silhouette: bool = True  # compare depth/alpha, colour/alpha (unbiased where alpha < 1)
+    coarse_iterations: int = 0  # of `iterations`, run first at 1/coarse_factor resolution (coarse-to-fine)
+    coarse_factor: int = 2
     use_gt_poses: bool = False  # mapping-only run on the dataset's poses (--gt-poses)
 
 

@@ -17,7 +17,7 @@ from panotaichi.slam import SlamCore
 from panotaichi.slam.densify import densify_mask, gaussians_from_pixels
 from panotaichi.slam.keyframes import Keyframes, View, view_of
 from panotaichi.slam.pose import constant_velocity, quat_to_rotmat_torch, rotation_angle_deg
-from panotaichi.slam.tracking import track_frame
+from panotaichi.slam.tracking import downsampled, track_frame
 from panotaichi.synth.generate import synth_scene
 from panotaichi.types import Frame, Intrinsics, RenderOutput
 
@@ -177,10 +177,27 @@ def test_tracking_recovers_a_perturbed_pose(frames):
     seen = out.alpha > 0.99
     obs = View(fs[0], out.color / out.alpha[..., None],
                torch.where(seen, out.depth / out.alpha, torch.zeros_like(out.depth)), truth)
-    pose, loss, iterations = track_frame(core._snapshot, obs, start, intr, TrackingConfig(iterations=100))
+    pose, loss, iterations = track_frame(core._snapshot, obs, start, intr, TrackingConfig(iterations=100, coarse_iterations=40))
     assert np.linalg.norm(start[:3, 3] - truth[:3, 3]) > 0.02 and rotation_angle_deg(start[:3, :3].T @ truth[:3, :3]) > 0.7
     assert np.linalg.norm(pose[:3, 3] - truth[:3, 3]) < 0.002
     assert rotation_angle_deg(pose[:3, :3].T @ truth[:3, :3]) < 0.1
+
+
+def test_downsampled_view_keeps_the_camera():
+    intr = Intrinsics(fx=40.0, fy=44.0, cx=20.0, cy=14.5, width=41, height=30)
+    depth = np.full((30, 41), 2.0, np.float32)
+    depth[0, 0] = 0.0  # one invalid pixel voids its whole block
+    depth[2:4, 2:4] = 4.0
+    frame = _tiny_frame(depth, intr)
+    small, sintr = downsampled(view_of(frame, np.eye(4), "cpu"), intr, 2)
+    assert (sintr.width, sintr.height) == (20, 15) and small.depth.shape == (15, 20)
+    assert small.depth[0, 0] == 0 and small.depth[1, 1] == 4.0 and small.depth[0, 1] == 2.0
+    assert torch.allclose(small.color[3, 4], view_of(frame, np.eye(4), "cpu").color[6:8, 8:10].mean((0, 1)))
+    # a point projects to the same place in both images (pixel centres at integer coordinates)
+    x = np.array([0.3, -0.2, 2.0])
+    u, v = intr.fx * x[0] / x[2] + intr.cx, intr.fy * x[1] / x[2] + intr.cy
+    us, vs = sintr.fx * x[0] / x[2] + sintr.cx, sintr.fy * x[1] / x[2] + sintr.cy
+    assert np.allclose([(us + 0.5) * 2 - 0.5, (vs + 0.5) * 2 - 0.5], [u, v])
 
 
 def _run(core, fs):

@@ -8,11 +8,13 @@ predicted camera-frame centres are computed once per frame instead of once per i
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import NamedTuple
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from panotaichi.config import TrackingConfig
 from panotaichi.geometry import invert_pose, make_pose
@@ -55,13 +57,25 @@ def tracking_loss(out, view: View, cfg: TrackingConfig) -> torch.Tensor:
     return masked_l1(depth, view.depth, mask) + cfg.color_weight * masked_l1(color, view.color, mask)
 
 
-def track_frame(snap: MapSnapshot, view: View, init_c2w: np.ndarray, intr: Intrinsics,
-                cfg: TrackingConfig) -> tuple[np.ndarray, float, int]:
-    """Refine the pose of `view` from init_c2w (4,4). Returns (best c2w, best loss, iterations run)."""
-    with torch.no_grad():
-        base = world_to_camera(snap.means, init_c2w)  # (N,3) in the predicted camera frame
-    dq = torch.tensor([0.0, 0.0, 0.0, 1.0], device=base.device, requires_grad=True)
-    dt = torch.zeros(3, device=base.device, requires_grad=True)
+def downsampled(view: View, intr: Intrinsics, factor: int) -> tuple[View, Intrinsics]:
+    """The view at 1/factor resolution: colour averaged over factor x factor blocks, depth averaged
+    over blocks that are wholly valid (else 0); the image is first cropped to a multiple of factor
+    at its right and bottom edges, which leaves the principal point where it is."""
+    w, h = intr.width // factor * factor, intr.height // factor * factor
+    crop = dataclasses.replace(intr, width=w, height=h)
+    color = F.avg_pool2d(view.color[:h, :w].permute(2, 0, 1)[None], factor)[0].permute(1, 2, 0)
+    depth = view.depth[:h, :w][None, None]
+    full = F.avg_pool2d((depth > 0).float(), factor)[0, 0] == 1.0
+    depth = torch.where(full, F.avg_pool2d(depth, factor)[0, 0], torch.zeros_like(full, dtype=depth.dtype))
+    return View(view.frame, color.contiguous(), depth, view.c2w), crop.resized(w // factor, h // factor)
+
+
+def _refine(snap: MapSnapshot, base: torch.Tensor, view: View, intr: Intrinsics, cfg: TrackingConfig,
+            iterations: int, dq0: torch.Tensor, dt0: torch.Tensor) -> tuple[float, torch.Tensor, torch.Tensor, int]:
+    """Adam on a pose correction (dq, dt) from (dq0, dt0). base (N,3): centres in the predicted camera.
+    Returns (best loss, its dq, its dt, iterations run)."""
+    dq = dq0.clone().requires_grad_(True)
+    dt = dt0.clone().requires_grad_(True)
     scale = 1.0  # step-size factor, cut by cfg.lr_decay on each plateau
 
     def adam():
@@ -69,9 +83,9 @@ def track_frame(snap: MapSnapshot, view: View, init_c2w: np.ndarray, intr: Intri
                                  {"params": [dt], "lr": cfg.lr_translation * scale}])
 
     opt = adam()
-    best = (math.inf, dq.detach().clone(), dt.detach().clone())
+    best = (math.inf, dq0.clone(), dt0.clone())
     since_best, decays, it = 0, 0, 0
-    for it in range(1, cfg.iterations + 1):
+    for it in range(1, iterations + 1):
         R = quat_to_rotmat_torch(dq)
         out = render_snapshot(snap, base @ R.T + dt, intr)
         loss = tracking_loss(out, view, cfg)
@@ -98,9 +112,26 @@ def track_frame(snap: MapSnapshot, view: View, init_c2w: np.ndarray, intr: Intri
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-    loss_best, q, t = best
+    return best[0], best[1], best[2], it
+
+
+def track_frame(snap: MapSnapshot, view: View, init_c2w: np.ndarray, intr: Intrinsics,
+                cfg: TrackingConfig) -> tuple[np.ndarray, float, int]:
+    """Refine the pose of `view` from init_c2w (4,4): the first cfg.coarse_iterations at
+    1/cfg.coarse_factor resolution (a quarter of the cost each), the rest at full resolution.
+    Returns (best c2w, best full-resolution loss, iterations run)."""
+    with torch.no_grad():
+        base = world_to_camera(snap.means, init_c2w)  # (N,3) in the predicted camera frame
+    q = torch.tensor([0.0, 0.0, 0.0, 1.0], device=base.device)
+    t = torch.zeros(3, device=base.device)
+    coarse = min(cfg.coarse_iterations, cfg.iterations) if cfg.coarse_factor > 1 else 0
+    done = 0
+    if coarse:
+        small, small_intr = downsampled(view, intr, cfg.coarse_factor)
+        loss, q, t, done = _refine(snap, base, small, small_intr, cfg, coarse, q, t)
+    loss, q, t, fine = _refine(snap, base, view, intr, cfg, cfg.iterations - coarse, q, t)
     with torch.no_grad():
         R = quat_to_rotmat_torch(q).double().cpu().numpy()
     delta = make_pose(R, t.double().cpu().numpy())  # predicted camera -> refined camera
     w2c = delta @ invert_pose(init_c2w)
-    return invert_pose(w2c), loss_best, it
+    return invert_pose(w2c), loss, done + fine
