@@ -12,6 +12,7 @@ median of --runs runs (after one warm-up that compiles), Gaussians, contributing
 """
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -22,11 +23,13 @@ import time
 
 import torch
 
-from panotaichi import backend
-from panotaichi.kernels import render
-from panotaichi.kernels.autograd import _DTYPES, project_and_bin
-from panotaichi.kernels.config import ALPHA_MIN, KernelConfig
-from panotaichi.slam.pose import quat_to_rotmat_torch
+# Taichi prints its banners on stdout; send them to stderr so that --json output stays parseable.
+with contextlib.redirect_stdout(sys.stderr):
+    from panotaichi import backend
+    from panotaichi.kernels import render
+    from panotaichi.kernels.autograd import _DTYPES, project_and_bin
+    from panotaichi.kernels.config import ALPHA_MIN, KernelConfig
+    from panotaichi.slam.pose import quat_to_rotmat_torch
 
 CASES = {"ff320": (320, 240, 1), "ff640": (640, 480, 1), "ff1200": (1200, 680, 1),
          "mapped": (320, 240, 5)}
@@ -181,7 +184,8 @@ def main(argv=None) -> int:
         print(f"error: unknown case(s) {bad}; choose from {list(CASES)}", file=sys.stderr)
         return 2
     try:
-        backend.init(arch=args.arch)
+        with contextlib.redirect_stdout(sys.stderr):
+            backend.init(arch=args.arch)
     except RuntimeError as e:  # e.g. --arch cuda on a machine without an NVIDIA GPU
         print(f"error: {e}", file=sys.stderr)
         return 2
