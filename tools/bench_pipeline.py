@@ -7,10 +7,16 @@ Modes: `threaded` (stages in threads, tracking of t+1 overlapping mapping of t),
 (threads, but tracking waits for the previous frame's mapping), `sequential` (one thread).
 The scene is the demo's (cached under recordings/); the run settings are the demo's plus --set.
 A 3-frame warm-up run compiles the kernels first so that no mode pays for compilation.
+
+    .venv/bin/python tools/bench_pipeline.py --gil-probe
+
+measures whether a Taichi kernel lets other Python threads run meanwhile (it bounds what
+threads can overlap on the CPU backend): a thread counting in a loop during a ~2 s kernel,
+against the same thread with the kernel idle.
 """
 
-from __future__ import annotations
 
+# No `from __future__ import annotations` here: Taichi reads the kernel's annotations as objects.
 import argparse
 import json
 import sys
@@ -34,6 +40,45 @@ MODES = {
 }
 
 
+def gil_probe() -> str:
+    import threading
+    import time
+
+    import taichi as ti
+
+    from panotaichi.backend import launch
+
+    out = ti.field(ti.f32, shape=1)
+
+    @ti.kernel
+    def busy(n: ti.i32):
+        for _ in range(1):  # one serial loop: the outermost loop is the parallel one
+            s = 0.0
+            for j in range(n):
+                s += ti.sin(ti.cast(j, ti.f32))
+            out[0] = s
+
+    launch(busy, 10)  # compile
+    count, stop = [0], [False]
+
+    def spin():
+        while not stop[0]:
+            count[0] += 1
+
+    t = threading.Thread(target=spin)
+    t.start()
+    time.sleep(0.3)
+    c0, t0 = count[0], time.perf_counter()
+    launch(busy, 60_000_000)
+    busy_s, c1 = time.perf_counter() - t0, count[0]
+    time.sleep(busy_s)
+    c2 = count[0]
+    stop[0] = True
+    t.join()
+    return (f"a Python thread counted {c1 - c0} times during a {busy_s:.2f} s Taichi kernel and "
+            f"{c2 - c1} times in the same time with no kernel running")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=60)
@@ -43,7 +88,12 @@ def main() -> int:
     ap.add_argument("--arch", default="cpu")
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--json", default=None, help="also write the results here")
+    ap.add_argument("--gil-probe", action="store_true", help="only run the GIL probe (see above)")
     args = ap.parse_args()
+    if args.gil_probe:
+        backend.init(arch=args.arch)
+        print(gil_probe())
+        return 0
     modes = args.modes.split(",")
     unknown = set(modes) - set(MODES)
     if unknown:
