@@ -97,6 +97,12 @@ def raster_kernels(cfg: KernelConfig):
         """A pixel before any Gaussian: T = 1, sums 0, not stopped."""
         return ti.Vector([1.0, 0.0, 0.0, 0.0, 0.0, 0.0, NOT_STOPPED], dt=real)
 
+    @ti.func
+    def contrib(gd):
+        """What a Gaussian adds to a pixel's forward state per unit weight a*T: its values,
+        1 to alpha, z to depth (T and last are updated separately)."""
+        return ti.Vector([0.0, gd[6], gd[7], gd[8], 1.0, gd[2], 0.0], dt=real)
+
     @ti.kernel
     def forward(tile_start: iarr1,  # (T+1,) pair range of each tile
                 pairs: iarr1,  # (P,) Gaussian ids sorted by (tile, depth)
@@ -121,7 +127,7 @@ def raster_kernels(cfg: KernelConfig):
                         gd = gdata[l, g]
                         if gd[4] > 0:
                             u, v, o = gd[0], gd[1], gd[5]
-                            add = ti.Vector([0.0, gd[6], gd[7], gd[8], 1.0, gd[2], 0.0], dt=real)
+                            add = contrib(gd)
                             inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey, qy, m = _box(
                                 x0, x1, y0, y1, u, v, gd[4], gd[3])
                             for py in range(ry0, ry1 + 1):
@@ -161,8 +167,7 @@ def raster_kernels(cfg: KernelConfig):
                                     if tn < T_MIN:
                                         st[6] = ti.cast(k - start, real)
                                         break
-                                    st += (a * st[0]) * ti.Vector(
-                                        [0.0, gd[6], gd[7], gd[8], 1.0, gd[2], 0.0], dt=real)
+                                    st += (a * st[0]) * contrib(gd)
                                     st[0] = tn
                         state[l, py, px] = st
 
