@@ -153,14 +153,6 @@ class EvalConfig:
 
 
 @dataclass(frozen=True)
-class Config:
-    backend: BackendConfig = field(default_factory=BackendConfig)
-    max_time_diff: float = 0.01  # trajectory association tolerance, in the timestamps' unit (evo's default)
-    id_gap: int = 10  # frames between the two views of the cross-view id consistency
-    covisible_depth_tol: float = 0.05  # relative depth agreement that makes a pixel co-visible
-
-
-@dataclass(frozen=True)
 class SynthConfig:
     """`panotaichi synth`: the scene, and the rates of the 2D label-noise model at --noise 1
     (every probability and amplitude is multiplied by --noise, probabilities capped at 1)."""
@@ -182,6 +174,11 @@ class SynthConfig:
     boundary_void: float = 0.3  # P(a frame gets a one-pixel void band along its boundaries)
     spurious: float = 0.7  # mean number of hallucinated segments per frame
     min_area: float = 0.0004  # segments under this fraction of the image are dropped (times --noise)
+
+
+@dataclass(frozen=True)
+class Config:
+    backend: BackendConfig = field(default_factory=BackendConfig)
     reader: ReaderConfig = field(default_factory=ReaderConfig)
     map: MapConfig = field(default_factory=MapConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
@@ -192,12 +189,12 @@ class SynthConfig:
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    synth: SynthConfig = field(default_factory=SynthConfig)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
 
-    synth: SynthConfig = field(default_factory=SynthConfig)
 # Per-dataset presets (SplaTAM's settings where it has them).
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "replica": {"tracking": {"iterations": 40}, "mapping": {"iterations": 60}},
