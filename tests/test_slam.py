@@ -15,7 +15,9 @@ from panotaichi.geometry import make_pose, quat_to_rotmat
 from panotaichi.io import open_scene
 from panotaichi.slam import SlamCore
 from panotaichi.slam.densify import densify_mask, gaussians_from_pixels
+from panotaichi.map import GaussianMap
 from panotaichi.slam.keyframes import Keyframes, View, view_of
+from panotaichi.slam.mapping import prune_mask
 from panotaichi.slam.pose import constant_velocity, quat_to_rotmat_torch, rotation_angle_deg
 from panotaichi.slam.tracking import downsampled, track_frame
 from panotaichi.synth.generate import synth_scene
@@ -142,6 +144,15 @@ def test_densification_adds_only_where_the_mask_says(frames):
     # the new Gaussians sit on the masked pixels
     v, u = pixels(core.gmap.snapshot().means[before:])
     assert bool(mask[v, u].all())
+
+
+def test_prune_mask_drops_transparent_and_oversized():
+    gmap = GaussianMap()
+    radius = torch.tensor([0.01, 0.01, 0.5, 0.02])
+    opacity = torch.tensor([0.9, 0.004, 0.9, 0.006])
+    gmap.add(torch.zeros(4, 3), torch.zeros(4, 3), radius, opacity)
+    keep = prune_mask(gmap, Config().mapping, max_radius=0.1)
+    assert keep.tolist() == [True, False, False, True]
 
 
 def test_keyframe_overlap_ranking():

@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     scene = open_scene(args.scene, cfg.reader)
     cfg = load_config(preset=args.preset or scene.layout, overrides=over)
     core = SlamCore(cfg, scene.intrinsics)
-    frames, est, ref, t_track, t_map = [], [], [], [], []
+    frames, est, ref, t_track, t_map, iters = [], [], [], [], [], []
     worst_step = 0.0
     t0 = time.perf_counter()
     bar = tqdm(scene, total=len(scene), desc="slam", unit="frame", file=sys.stderr)
@@ -63,6 +63,7 @@ def main(argv=None) -> int:
         r = core.track(frame)
         m = core.map(frame, r.pose)
         t_track.append(r.seconds)
+        iters.append(r.iterations)
         t_map.append(m.seconds)
         est.append(r.pose)
         if frame.pose_gt is not None:
@@ -89,6 +90,7 @@ def main(argv=None) -> int:
         if len(ref) == len(est) else None,
         "worst_step_error_cm": 100 * worst_step,
         "psnr_db": float(np.mean(psnrs)), "depth_l1_cm": 100 * float(np.mean(l1s)),
+        "tracking_iterations_per_frame": float(np.mean(iters[1:] or [0])),
         "tracking_s_per_frame": float(np.mean(t_track)), "mapping_s_per_frame": float(np.mean(t_map)),
         "wall_s_per_frame": wall / max(len(est), 1), "gaussians": core.gmap.n,
     }

@@ -132,8 +132,9 @@ class SlamCore:
             return {
                 "map": self.gmap.state_dict(),
                 "keyframes": [view_state(v) for v in self.keyframes.views],
-                "poses": {i: torch.from_numpy(p.copy()) for i, p in self.poses.items()},
-                "recent": [torch.from_numpy(p.copy()) for p in self._recent],
+                # list() copies in one step: tracking may add a pose meanwhile
+                "poses": {i: torch.from_numpy(p.copy()) for i, p in list(self.poses.items())},
+                "recent": [torch.from_numpy(p.copy()) for p in list(self._recent)],
                 "init_index": self._init_index,
                 "scene_radius": self.scene_radius,
                 "rng": self._gen.get_state(),
