@@ -192,5 +192,9 @@ def test_bad_inputs():
         render(*tensors, K, 8, 8, layers="depth")
     with pytest.raises(ValueError, match="image size"):
         render(*tensors, K, 0, 8)
+    bad = tensors[0].clone()
+    bad[3, 0] = float("nan")
+    with pytest.raises(ValueError, match="non-finite"):
+        render(bad, *tensors[1:], K, 8, 8)
     with pytest.raises(TypeError, match="float32 or float64"):
         render(tensors[0].half(), *tensors[1:], K, 8, 8)

@@ -166,8 +166,18 @@ def _check(means_cam, per_gaussian: dict, K, width, height, tile) -> None:
         want = (n, cols) if cols else (n,)
         if not isinstance(t, torch.Tensor) or tuple(t.shape) != want:
             raise ValueError(f"{name} must have shape {want}, not {getattr(t, 'shape', t)}")
+    # Geometry decides which tiles and pixels get written: a NaN there must not reach the
+    # kernels' integer casts (fast math drops NaN checks), so it is refused here.
+    for name in ("radius", "opacity", "sem_radius", "sem_opacity"):
+        t, _, used = per_gaussian[name]
+        if used and not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{name} has non-finite values")
+    if not bool(torch.isfinite(means_cam).all()):
+        raise ValueError("means_cam has non-finite values")
     if not isinstance(K, torch.Tensor) or tuple(K.shape) != (3, 3):
         raise ValueError(f"K must be a (3,3) tensor, not {getattr(K, 'shape', K)}")
+    if not bool(torch.isfinite(K).all()) or float(K[0, 0]) <= 0 or float(K[1, 1]) <= 0:
+        raise ValueError(f"K must be finite with positive focal lengths, not {K.tolist()}")
     if int(width) < 1 or int(height) < 1:
         raise ValueError(f"image size must be at least 1x1, not {width}x{height}")
     if not 1 <= int(tile) <= 32:  # tile*tile threads form one GPU block (at most 1024)
