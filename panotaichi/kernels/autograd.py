@@ -176,8 +176,9 @@ def _check(means_cam, per_gaussian: dict, K, width, height, tile) -> None:
         raise ValueError("means_cam has non-finite values")
     if not isinstance(K, torch.Tensor) or tuple(K.shape) != (3, 3):
         raise ValueError(f"K must be a (3,3) tensor, not {getattr(K, 'shape', K)}")
-    if not bool(torch.isfinite(K).all()) or float(K[0, 0]) <= 0 or float(K[1, 1]) <= 0:
-        raise ValueError(f"K must be finite with positive focal lengths, not {K.tolist()}")
+    k = K.detach()
+    if not bool(torch.isfinite(k).all()) or float(k[0, 0]) <= 0 or float(k[1, 1]) <= 0:
+        raise ValueError(f"K must be finite with positive focal lengths, not {k.tolist()}")
     if int(width) < 1 or int(height) < 1:
         raise ValueError(f"image size must be at least 1x1, not {width}x{height}")
     if not 1 <= int(tile) <= 32:  # tile*tile threads form one GPU block (at most 1024)
