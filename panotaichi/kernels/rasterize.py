@@ -78,7 +78,7 @@ def raster_kernels(cfg: KernelConfig):
     bvec = ti.types.ndarray(dtype=ti.types.vector(BSTATE, real), ndim=3)
     arr2 = ti.types.ndarray(dtype=real, ndim=2)
     arr3 = ti.types.ndarray(dtype=real, ndim=3)
-    arr4 = ti.types.ndarray(dtype=real, ndim=4)
+    v3arr3 = ti.types.ndarray(dtype=ti.types.vector(3, real), ndim=3)
     iarr1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
     ivec4 = ti.types.ndarray(dtype=ti.types.vector(4, ti.i32), ndim=1)
     n_layers = int(cfg.color) + int(cfg.semantic)
@@ -218,8 +218,9 @@ def raster_kernels(cfg: KernelConfig):
         if ti.static(has_depth):
             if l == 0:
                 gd = g_depth[py, px]
-        return ti.Vector([st[0], 0.0, g_vals[l, py, px, 0], g_vals[l, py, px, 1],
-                          g_vals[l, py, px, 2], g_alpha[l, py, px], gd, st[6]], dt=real)
+        gv = g_vals[l, py, px]
+        return ti.Vector([st[0], 0.0, gv[0], gv[1], gv[2], g_alpha[l, py, px], gd, st[6]],
+                         dt=real)
 
     @ti.kernel
     def backward(tile_start: iarr1,  # (T+1,)
@@ -227,7 +228,7 @@ def raster_kernels(cfg: KernelConfig):
                  gdata: gvec,  # (L,N)
                  width: ti.i32, height: ti.i32, tiles_x: ti.i32,
                  state: fvec,  # (L,H,W) from forward
-                 g_vals: arr4,  # (L,H,W,3) dL/d rendered values
+                 g_vals: v3arr3,  # (L,H,W,3) dL/d rendered values
                  g_alpha: arr3,  # (L,H,W) dL/d alpha
                  g_depth: arr2,  # (H,W) dL/d depth (ignored without the colour layer)
                  rect: ivec4,  # (N,4) tile rectangles from project
