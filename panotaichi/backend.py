@@ -67,8 +67,13 @@ def _ti_init(arch: str, threads: int, offline_cache: bool, debug: bool) -> Backe
         ti.init(arch=ti.cuda, **common)
     elif arch == "vulkan":
         ti.init(arch=ti.vulkan, **common)
-    else:  # auto: Taichi tries CUDA, then Vulkan/Metal, and falls back to the CPU
-        ti.init(arch=ti.gpu, **common)
+    else:
+        # auto: CUDA, else Vulkan, else the CPU. Not ti.gpu: its OpenGL/GLES probe segfaults on
+        # machines with Mesa's libraries but no display (Taichi 1.7.4 on the CPU dev machines).
+        from taichi.lang.misc import is_arch_supported
+
+        gpu = next((a for a in (ti.cuda, ti.vulkan) if is_arch_supported(a)), None)
+        ti.init(arch=gpu or ti.cpu, **common)
     got = ti.lang.impl.current_cfg().arch
     name = {ti.x64: "cpu", ti.arm64: "cpu", ti.cuda: "cuda", ti.vulkan: "vulkan"}.get(got, str(got))
     if arch not in ("auto", name):
