@@ -217,3 +217,19 @@ def test_skipped_frame_is_an_event_and_a_gap(scene, tmp_path):
     assert 3 not in stamps.tolist() and len(stamps) == N - 1
     flat = " ".join(RrdContents(tmp_path / "r" / "recording.rrd").texts())
     assert "frames 3..3 skipped" in flat and "frame000003" in flat  # the gap and the reader's warning
+
+
+def test_scene_without_pseudo_labels_runs_geometry_only(scene, tmp_path, capsys):
+    import shutil
+
+    plain = tmp_path / "scene"
+    shutil.copytree(scene, plain, ignore=shutil.ignore_patterns("panoptic_pred"))
+    made = []
+    core_f, lift_f = factories(0.0, made)
+    m = run(plain, config(), tmp_path / "r", core_factory=core_f, lifter_factory=lift_f, progress=False)
+    assert "geometry only: the scene has no pseudo-labels" in capsys.readouterr().err
+    assert m["status"] == "complete" and m["panoptic"] is False and len(made) == 1  # no lifter was built
+    assert not (tmp_path / "r" / "panoptic").exists() and len(list((tmp_path / "r" / "renders").glob("*"))) == 2 * N
+    rrd = RrdContents(tmp_path / "r" / "recording.rrd")
+    assert not rrd.frames(f"{IMG}/render/semantic", "SegmentationImage:buffer")
+    assert rrd.frames(f"{IMG}/render/rgb", "EncodedImage:blob") == set(range(N))
