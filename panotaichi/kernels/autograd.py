@@ -53,7 +53,8 @@ def _forward_job(cfg: KernelConfig, means, radius, opacity, vals, k4, width, hei
                                                      height)
     state = torch.empty(radius.shape[0], height, width, FSTATE, dtype=means.dtype,
                         device=means.device)
-    raster_kernels(cfg)[0](tile_start, pairs, gdata, width, height, -(-width // cfg.tile), state)
+    raster_kernels(cfg)[0](tile_start, pairs, gdata, width, height, -(-width // cfg.tile),
+                           state.view(-1, FSTATE))
     return state, (gdata, rect, tile_start, pairs)
 
 
@@ -63,14 +64,14 @@ def _backward_job(cfg: KernelConfig, means, radius, k4, width, height, saved, st
     g_alpha (L,H,W). Returns (g_means (N,3), g_radius (L,N), g_out (L,N,GOUT))."""
     gdata, rect, tile_start, pairs = saved
     # The CPU path keeps per-pixel scratch; the GPU path keeps it in registers.
-    scratch = state.shape[:3] if not cfg.gpu else (1, 1, 1)
-    bstate = torch.empty(*scratch, BSTATE, dtype=means.dtype, device=means.device)
+    scratch = state[..., 0].numel() if not cfg.gpu else 1
+    bstate = torch.empty(scratch, BSTATE, dtype=means.dtype, device=means.device)
     if g_depth is None:
         g_depth = torch.zeros(1, 1, dtype=means.dtype, device=means.device)
     g_out = torch.zeros(radius.shape[0], means.shape[0], GOUT, dtype=means.dtype,
                         device=means.device)
-    raster_kernels(cfg)[1](tile_start, pairs, gdata, width, height, -(-width // cfg.tile), state,
-                           g_vals, g_alpha, g_depth, rect, bstate, g_out)
+    raster_kernels(cfg)[1](tile_start, pairs, gdata, width, height, -(-width // cfg.tile),
+                           state.view(-1, FSTATE), g_vals, g_alpha, g_depth, rect, bstate, g_out)
     g_means = torch.zeros_like(means)
     g_radius = torch.zeros_like(radius)
     if means.shape[0]:
