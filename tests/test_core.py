@@ -67,3 +67,15 @@ def test_backend_launch_from_other_thread_runs_on_owner():
     assert out == [5] and seen == ["taichi-owner"]
     with pytest.raises(ZeroDivisionError):
         backend.launch(lambda: 1 / 0)
+
+
+def test_auto_arch_starts_without_a_display():
+    """auto probes CUDA and Vulkan only: Taichi's own ti.gpu probe (OpenGL/GLES) segfaults on
+    display-less machines with Mesa's libraries. A fresh process, as the backend starts once."""
+    import subprocess
+    import sys
+
+    code = "from panotaichi import backend; print(backend.init('auto').arch)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] in ("cpu", "cuda", "vulkan")

@@ -161,10 +161,3 @@ def test_options_map_to_config(scene, tmp_path):
     assert cfg.record.connect == "127.0.0.1:9876" and cfg.record.mcap == "x.mcap" and cfg.eval.eval_every == 3
     assert cfg.reader.size == "32x24" and cfg.pipeline.queue_size == 5
     assert cfg.mapping.iterations == PRESETS["replica"]["mapping"]["iterations"]  # the detected layout's preset
-
-
-def test_auto_arch_probes_only_cuda_and_vulkan():
-    """Taichi's own ti.gpu probe (OpenGL/GLES) segfaults on display-less machines with Mesa."""
-    from panotaichi.commands.stream import resolve_arch
-
-    assert resolve_arch("auto") in ("cuda", "vulkan", "cpu") and resolve_arch("cpu") == "cpu"

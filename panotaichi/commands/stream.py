@@ -105,21 +105,6 @@ def default_run_dir(dataset: str) -> Path:
     return Path("recordings") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
-def resolve_arch(arch: str) -> str:
-    """'auto' -> cuda, else vulkan, else cpu, probing only those two.
-
-    backend.init('auto') asks Taichi for ti.gpu, whose OpenGL/GLES probe segfaults on a machine
-    with Mesa's libraries but no display (Taichi 1.7.4, seen on the 2-core CPU machines); the
-    project's GPU arches are CUDA and Vulkan anyway.
-    """
-    if arch != "auto":
-        return arch
-    import taichi as ti
-    from taichi.lang.misc import is_arch_supported
-
-    return next((name for name in ("cuda", "vulkan") if is_arch_supported(getattr(ti, name))), "cpu")
-
-
 def run(args: argparse.Namespace) -> int:
     from panotaichi import backend
     from panotaichi.pipeline import StageError
@@ -130,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = build_config(args)
     run_dir = Path(args.resume) if args.resume else Path(args.out) if args.out else default_run_dir(args.dataset)
     b = cfg.backend
-    info = backend.init(arch=resolve_arch(b.arch), threads=b.threads or None, offline_cache=b.offline_cache,
+    info = backend.init(arch=b.arch, threads=b.threads or None, offline_cache=b.offline_cache,
                         torch_threads=b.torch_threads)
     print(f"panotaichi stream: {args.dataset} -> {run_dir} (Taichi on {info.arch}: {info.device}; "
           f"{'sequential' if cfg.pipeline.sequential else 'threaded'})", file=sys.stderr)
