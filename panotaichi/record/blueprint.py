@@ -21,7 +21,9 @@ def default_blueprint(has_labels: bool = True, has_gt: bool = False) -> rrb.Blue
     if has_labels:
         images += [view("input/semantic", "pseudo-label classes"), view("render/semantic", "map classes"),
                    view("input/instance", "pseudo-label segments"), view("render/instance", "map instances")]
-    plots = [rrb.TimeSeriesView(origin="metrics/tracking", name="tracking"),
+    # Loss and iteration count differ by orders of magnitude: one plot each, or the loss is flat.
+    plots = [rrb.TimeSeriesView(origin="metrics/tracking/loss", name="tracking loss"),
+             rrb.TimeSeriesView(origin="metrics/tracking/iterations", name="tracking iterations"),
              rrb.TimeSeriesView(origin="metrics/quality", name="PSNR / depth L1"),
              rrb.TimeSeriesView(origin="metrics/map", name="Gaussians"),
              rrb.TimeSeriesView(origin="metrics/time", name="ms per stage")]

@@ -74,6 +74,21 @@ def _semantic(ids: np.ndarray, segments: dict[int, Segment]) -> np.ndarray:
     return np.where(sem < 0, 0, sem).astype(np.uint16)
 
 
+# Instance ids of the map (thing = region index + 1, stuff above) get fixed colours, so one
+# instance keeps its colour in every frame and every viewer session.
+INSTANCE_COLOURS = 1024
+
+
+def _instance_context() -> rr.AnnotationContext:
+    """Hues spread by the golden ratio: neighbouring ids get clearly different colours."""
+    infos = [rr.AnnotationInfo(id=0, label="void", color=(0, 0, 0))]
+    for i in range(1, INSTANCE_COLOURS):
+        h = (i * 0.618033988749895) % 1.0
+        hsv = np.uint8([[[int(h * 180), 200 if i % 2 else 255, 255 if i % 3 else 190]]])
+        infos.append(rr.AnnotationInfo(id=i, color=tuple(int(c) for c in cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0])))
+    return rr.AnnotationContext(infos)
+
+
 def _instance(ids: np.ndarray) -> np.ndarray:
     """Segment ids as a SegmentationImage; ids beyond uint16 fold (only colours depend on them)."""
     return (np.asarray(ids, dtype=np.int64) % 65536).astype(np.uint16)
@@ -133,6 +148,7 @@ class RerunRecorder:
                                         for c in categories.values()])
             rr_log(f"{IMG}/input/semantic", ctx, static=True)
             rr_log(f"{IMG}/render/semantic", ctx, static=True)
+            rr_log(f"{IMG}/render/instance", _instance_context(), static=True)
 
     def _image(self, entity: str, rgb: np.ndarray) -> None:
         """rgb (H,W,3) uint8; JPEG keeps long recordings small unless jpeg_quality = 0."""
