@@ -9,6 +9,7 @@ median of --runs runs (after one warm-up that compiles), Gaussians, contributing
     .venv/bin/python tools/profile.py                      # all cases on the CPU
     .venv/bin/python tools/profile.py --arch cuda --json   # a GPU, machine-readable
     .venv/bin/python tools/profile.py --cases ff320 --layers color --grads means  # tracking
+    .venv/bin/python tools/profile.py --cases ff320 --stl 320x240         # plus the STL kernel
 """
 
 import argparse
@@ -177,6 +178,9 @@ def main(argv=None) -> int:
     ap.add_argument("--grads", default="all", choices=["all", "means"],
                     help="means: gradients w.r.t. means_cam only, as tracking needs")
     ap.add_argument("--json", action="store_true", help="one JSON object per case on stdout")
+    ap.add_argument("--stl", default="320x240,640x480", metavar="SIZES",
+                    help="also time Spatial-Temporal Lifting (T=4) at these sizes, via tools/bench_stl.py; "
+                         "empty to skip")
     args = ap.parse_args(argv)
     names = [c for c in args.cases.split(",") if c]
     bad = [c for c in names if c not in CASES]
@@ -203,6 +207,14 @@ def main(argv=None) -> int:
                   f"  {row['pairs_per_s'] / 1e6:.1f} Mpairs/s  pose autograd "
                   f"{row['pose_autograd_ms']:.2f} ms  [{row['backend']}, "
                   f"{row['device']}]", flush=True)
+    if args.stl:
+        # The STL kernel's own benchmark, run in this process on the same backend.
+        import importlib.util
+
+        spec = importlib.util.spec_from_file_location("bench_stl", os.path.join(os.path.dirname(__file__), "bench_stl.py"))
+        bench_stl = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(bench_stl)
+        return bench_stl.main(["--arch", args.arch, "--sizes", args.stl] + (["--json"] if args.json else []))
     return 0
 
 
