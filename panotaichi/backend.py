@@ -68,12 +68,13 @@ def _ti_init(arch: str, threads: int, offline_cache: bool, debug: bool) -> Backe
     elif arch == "vulkan":
         ti.init(arch=ti.vulkan, **common)
     else:
-        # auto: CUDA, else Vulkan, else the CPU. Not ti.gpu: its OpenGL/GLES probe segfaults on
-        # machines with Mesa's libraries but no display (Taichi 1.7.4 on the CPU dev machines).
+        # auto: CUDA when there is one, else the CPU. Not ti.gpu: its OpenGL/GLES probe segfaults
+        # on machines with Mesa's libraries but no display (Taichi 1.7.4). Not Vulkan unasked:
+        # Mesa's software Vulkan (lavapipe) counts as a device, renders slower than the CPU
+        # backend, and lacks the 64-bit atomics the STL voxel hash relies on.
         from taichi.lang.misc import is_arch_supported
 
-        gpu = next((a for a in (ti.cuda, ti.vulkan) if is_arch_supported(a)), None)
-        ti.init(arch=gpu or ti.cpu, **common)
+        ti.init(arch=ti.cuda if is_arch_supported(ti.cuda) else ti.cpu, **common)
     got = ti.lang.impl.current_cfg().arch
     name = {ti.x64: "cpu", ti.arm64: "cpu", ti.cuda: "cuda", ti.vulkan: "vulkan"}.get(got, str(got))
     if arch not in ("auto", name):
@@ -92,6 +93,8 @@ def _ti_init(arch: str, threads: int, offline_cache: bool, debug: bool) -> Backe
 def init(arch: str = "auto", threads: int | None = None, offline_cache: bool = True,
          debug: bool = False, torch_threads: int | None = 1) -> BackendInfo:
     """Initialise Taichi on `arch` (one of ARCHES) once per process; later calls return the same.
+
+    auto = CUDA when Taichi finds an NVIDIA GPU, else the CPU; Vulkan only when asked for.
 
     threads: CPU threads for Taichi (default: all cores). torch_threads: intra-op threads for
     torch; 1 by default because torch's own pool fights Taichi's for the same cores (a sort of

@@ -70,12 +70,13 @@ def test_backend_launch_from_other_thread_runs_on_owner():
 
 
 def test_auto_arch_starts_without_a_display():
-    """auto probes CUDA and Vulkan only: Taichi's own ti.gpu probe (OpenGL/GLES) segfaults on
-    display-less machines with Mesa's libraries. A fresh process, as the backend starts once."""
+    """auto probes CUDA only: Taichi's own ti.gpu probe (OpenGL/GLES) segfaults on display-less
+    machines with Mesa's libraries, and Mesa's software Vulkan must not win over the CPU.
+    A fresh process, as the backend starts once."""
     import subprocess
     import sys
 
     code = "from panotaichi import backend; print(backend.init('auto').arch)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip().splitlines()[-1] in ("cpu", "cuda", "vulkan")
+    assert out.stdout.strip().splitlines()[-1] in ("cpu", "cuda")

@@ -34,6 +34,18 @@ def test_hash_matches_numpy_unique_with_collisions():
     assert pairs.shape[1] == inv.max() + 1
 
 
+def test_keys_differing_only_in_high_bits_do_not_cluster():
+    """A wall of voxels that differ in x (the high bits of a voxel key) at 50% load: with a hash
+    that ignored high key bits they shared homes and insertion ran out of probes."""
+    vx, vy = np.meshgrid(np.arange(400), np.arange(80), indexing="ij")
+    keys = torch.from_numpy(((vx.astype(np.int64) + (1 << 20)) << 42) | ((vy.astype(np.int64) + (1 << 20)) << 21)
+                            | (1 << 20)).reshape(-1)
+    table = KeyTable(len(keys))
+    slots = table.insert(keys)
+    assert table.capacity <= 4 * len(keys) and (slots >= 0).all()
+    assert torch.equal(table.table[slots], keys) and len(torch.unique(slots)) == len(keys)
+
+
 def test_hash_fills_to_capacity_then_grows():
     rng = np.random.default_rng(1)
     table = KeyTable(256)

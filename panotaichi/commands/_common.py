@@ -10,7 +10,8 @@ from panotaichi.config import Config, load_config, parse_set
 
 def add_backend_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--arch", choices=ARCHES, default=None,
-                   help="Taichi backend: auto = a GPU when Taichi finds one, else the CPU (default: auto)")
+                   help="Taichi backend: auto = CUDA when Taichi finds an NVIDIA GPU, else the CPU; "
+                        "vulkan only when asked for (default: auto)")
     p.add_argument("--threads", type=int, default=None, help="CPU threads for Taichi (default: all cores)")
 
 

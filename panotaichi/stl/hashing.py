@@ -23,7 +23,11 @@ from panotaichi import backend
 
 EMPTY = (1 << 63) - 1  # key of an empty slot, also the key of "no point" (invalid depth)
 _BIAS = 1 << 20  # voxel coordinates in [-2^20, 2^20) pack into 21 bits each
-_MULT = 0x9E3779B97F4A7C15  # Fibonacci hashing multiplier
+# splitmix64's finaliser: every key bit reaches the low bits the mask keeps. (A plain multiply
+# keeps only low key bits there, so voxels that differ only in x, the high bits of a voxel key,
+# shared one home, clustered, and the probe budget ran out at 50% load.)
+_MIX1 = 0xBF58476D1CE4E5B9
+_MIX2 = 0x94D049BB133111EB
 _LABEL_BITS = 24  # pair key = voxel slot << 24 | label
 _MAX_LABEL = (1 << _LABEL_BITS) - 1
 _VIEW_BITS = 6  # triple key = pair key << 6 | view: at most 64 views per call
@@ -32,8 +36,11 @@ _MAX_COUNT = (1 << 16) - 1  # votes and pixels saturate here in the packed winne
 
 @ti.func
 def _home(key, mask):
-    h = ti.cast(key, ti.u64) * ti.u64(_MULT)
-    return ti.cast(h >> ti.u64(29), ti.i64) & mask
+    h = ti.cast(key, ti.u64)
+    h = (h ^ (h >> ti.u64(30))) * ti.u64(_MIX1)
+    h = (h ^ (h >> ti.u64(27))) * ti.u64(_MIX2)
+    h = h ^ (h >> ti.u64(31))
+    return ti.cast(h & ti.cast(mask, ti.u64), ti.i64)
 
 
 @ti.kernel
@@ -184,7 +191,11 @@ class KeyTable:
         self.table = torch.full((capacity,), EMPTY, dtype=torch.int64, device=self.device)
         live = old[old != EMPTY].contiguous()
         if not self._try_insert(live):
-            raise RuntimeError("hash table rehash overflowed")  # cannot happen: capacity > live
+            # Cannot happen at half load with working 64-bit atomics; seen on Mesa's software
+            # Vulkan, whose i64 atomic_min does not take effect.
+            raise RuntimeError(f"voxel hash insertion failed at {len(live)}/{capacity} slots on Taichi's "
+                               f"{backend.info().arch} backend (64-bit atomics not working?); "
+                               "use --arch cpu or cuda")
 
     def slot_map(self) -> torch.Tensor:
         """(old_capacity,) int64: the current slot of each slot of `before_growth` (-1 = was empty)."""
