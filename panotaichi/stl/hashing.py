@@ -23,9 +23,8 @@ from panotaichi import backend
 
 EMPTY = (1 << 63) - 1  # key of an empty slot, also the key of "no point" (invalid depth)
 _BIAS = 1 << 20  # voxel coordinates in [-2^20, 2^20) pack into 21 bits each
-# splitmix64's finaliser: every key bit reaches the low bits the mask keeps. (A plain multiply
-# keeps only low key bits there, so voxels that differ only in x, the high bits of a voxel key,
-# shared one home, clustered, and the probe budget ran out at 50% load.)
+# splitmix64's finaliser: every key bit reaches the low bits the mask keeps (bit j of a plain
+# product depends only on key bits 0..j, so the x of a voxel key, its high bits, barely mattered).
 _MIX1 = 0xBF58476D1CE4E5B9
 _MIX2 = 0x94D049BB133111EB
 _LABEL_BITS = 24  # pair key = voxel slot << 24 | label
