@@ -21,7 +21,7 @@ from panotaichi.kernels.binning import bin_pairs
 from panotaichi.kernels.config import (BSTATE, FSTATE, GDATA, GOUT, LAYERS, NEAR, NOT_STOPPED,
                                        TILE, KernelConfig)
 from panotaichi.kernels.project import project_kernels
-from panotaichi.kernels.rasterize import raster_kernels
+from panotaichi.kernels.rasterize import band_rows, raster_kernels
 from panotaichi.types import RenderOutput
 
 _DTYPES = {torch.float32: "f32", torch.float64: "f64"}
@@ -54,7 +54,7 @@ def _forward_job(cfg: KernelConfig, means, radius, opacity, vals, k4, width, hei
     state = torch.empty(radius.shape[0], height, width, FSTATE, dtype=means.dtype,
                         device=means.device)
     raster_kernels(cfg)[0](tile_start, pairs, gdata, width, height, -(-width // cfg.tile),
-                           state.view(-1, FSTATE))
+                           band_rows(cfg, tile_start.shape[0] - 1), state.view(-1, FSTATE))
     return state, (gdata, rect, tile_start, pairs)
 
 
@@ -71,7 +71,8 @@ def _backward_job(cfg: KernelConfig, means, radius, k4, width, height, saved, st
     g_out = torch.zeros(radius.shape[0], means.shape[0], GOUT, dtype=means.dtype,
                         device=means.device)
     raster_kernels(cfg)[1](tile_start, pairs, gdata, width, height, -(-width // cfg.tile),
-                           state.view(-1, FSTATE), g_vals, g_alpha, g_depth, rect, bstate, g_out)
+                           band_rows(cfg, tile_start.shape[0] - 1), state.view(-1, FSTATE),
+                           g_vals, g_alpha, g_depth, rect, bstate, g_out)
     g_means = torch.zeros_like(means)
     g_radius = torch.zeros_like(radius)
     if means.shape[0]:

@@ -37,6 +37,13 @@ NOT_STOPPED = float(2**24)
 BIN_CHUNKS = 32
 
 TILE = 16  # tile side in pixels: 256 threads per GPU block, a 1 KiB float plane per CPU tile
+# The CPU kernels run one task per layer and row band of a tile, with the tiles cut into as
+# many bands as it takes to reach MIN_CPU_TASKS tasks: Taichi's CPU thread pool kept a loop of a
+# few hundred tasks on one of the two cores (measured with equal tasks: 300 ran on one thread,
+# 600 mostly, 1000+ on both), and a 320x240 image has only 300 tiles. Bands are not free (each
+# walks its tile's whole list and sets up its own box per Gaussian), so larger images get none;
+# 320x240 fwd+bwd in one process: 1024 -> 114 ms, 2048 -> 138 ms, 4096 -> 159 ms, per tile 164.
+MIN_CPU_TASKS = 1024
 LAYERS = ("both", "color", "semantic")  # values of render(..., layers=)
 
 

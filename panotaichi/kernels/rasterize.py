@@ -1,12 +1,13 @@
 """Stages 3-4: rasterize the sorted tile lists (forward) and back-propagate through them.
 
 Two paths from one source, chosen by `ti.static(cfg.gpu)`:
-- CPU (Taichi's outermost loop is the only parallel one): one task per tile that walks the tile's
-  Gaussians front to back and touches only the pixels inside each one's culling box, with the
-  Gaussian evaluated by a separable recurrence (`_box`). A per-pixel loop over the whole list
-  evaluates ~14x more exponentials than contribute for the one-pixel Gaussians of a SLAM map.
-  Backward walks back to front, sums each Gaussian's gradients over the tile's pixels locally and
-  does one atomic add per Gaussian and tile.
+- CPU (Taichi's outermost loop is the only parallel one): one task per layer and row band of a
+  tile (`band_rows`, see config.MIN_CPU_TASKS) that walks the tile's Gaussians front to back and
+  touches only the pixels inside each one's culling box, with the Gaussian evaluated by a
+  separable recurrence (`_box`). A per-pixel loop over the whole list evaluates ~14x more
+  exponentials than contribute for the one-pixel Gaussians of a SLAM map.
+  Backward walks back to front, sums each Gaussian's gradients over the band's pixels locally and
+  does one atomic add per Gaussian and band.
 - GPU: one thread per pixel, one block per tile; each thread walks its tile's list (front to back
   with early exit; backward back to front from its last contributor) with atomics per pair.
   Compile-clean by construction; it also runs on the CPU backend, which is how the tests check it.
@@ -14,8 +15,8 @@ Two paths from one source, chosen by `ti.static(cfg.gpu)`:
 Per-pixel state is one vector per layer and pixel (config.FSTATE / BSTATE): a vector ndarray
 element costs one address computation, where each scalar access costs its own (10x in the
 inner loop, measured). The state arrays are flat, (L*H*W,) with index (l*H + py)*W + px, so that
-the inner loop adds px to a per-row base (5-8% faster than 3-D indexing, measured). Layer slots: see project.py. Both paths test alpha >= 1/255 exactly; the
-culling box only bounds where to look.
+the inner loop adds px to a per-row base (5-8% faster than 3-D indexing, measured). Layer slots:
+see project.py. Both paths test alpha >= 1/255 exactly; the culling box only bounds where to look.
 """
 
 import functools
@@ -23,7 +24,7 @@ import functools
 import taichi as ti
 
 from panotaichi.kernels.config import (ALPHA_MAX, ALPHA_MIN, BSTATE, FSTATE, GDATA, GOUT,
-                                       NOT_STOPPED, RECUR_MIN_R, T_MIN, KernelConfig)
+                                       MIN_CPU_TASKS, NOT_STOPPED, RECUR_MIN_R, T_MIN, KernelConfig)
 from panotaichi.kernels.project import real_type
 
 
@@ -69,6 +70,13 @@ def _step(recur, ex, qx, ey, m, dx, dy, inv):
     return e, ex * qx, qx * m
 
 
+def band_rows(cfg: KernelConfig, n_tiles: int) -> int:
+    """Rows per CPU task: the fewest bands per tile that give MIN_CPU_TASKS tasks (config.py)."""
+    n_layers = int(cfg.color) + int(cfg.semantic)
+    bands = min(cfg.tile, -(-MIN_CPU_TASKS // max(1, n_layers * n_tiles)))
+    return -(-cfg.tile // bands)
+
+
 @functools.lru_cache(maxsize=None)
 def raster_kernels(cfg: KernelConfig):
     """(forward, backward) rasterization kernels compiled for `cfg`."""
@@ -86,6 +94,25 @@ def raster_kernels(cfg: KernelConfig):
     has_depth = cfg.color  # slot 0 is the colour layer exactly when it is rendered
     tile, gpu, appearance = cfg.tile, cfg.gpu, cfg.grad_appearance
     block = tile * tile
+
+    @ti.func
+    def band_of(task, rows, tiles_x, width, height):
+        """CPU path: task -> (layer, tile, x0, x1, y0, y1), its pixel rectangle (may be empty)
+        for bands of `rows` rows. The layer varies fastest, so that neighbouring tasks read the
+        same pair list."""
+        bands = (tile + rows - 1) // rows
+        lay, tb = task % n_layers, task // n_layers
+        t, b = tb // bands, tb % bands
+        x0, ty0 = (t % tiles_x) * tile, (t // tiles_x) * tile
+        y0 = ty0 + b * rows
+        x1 = ti.min(x0 + tile, width)
+        y1 = ti.max(y0, ti.min(y0 + rows, ty0 + tile, height))
+        return lay, t, x0, x1, y0, y1
+
+    @ti.func
+    def touches_rows(gd, y0, y1):
+        """A Gaussian's culling box may reach rows [y0, y1) (a superset of `_row_span`'s)."""
+        return gd[4] > 0 and gd[1] - gd[4] < y1 and gd[1] + gd[4] > y0 - 1
 
     @ti.func
     def pixel_of(idx, tiles_x):
@@ -109,24 +136,24 @@ def raster_kernels(cfg: KernelConfig):
                 pairs: iarr1,  # (P,) Gaussian ids sorted by (tile, depth)
                 gdata: gvec,  # (L,N) records from project
                 width: ti.i32, height: ti.i32, tiles_x: ti.i32,
+                rows: ti.i32,  # rows per CPU task (band_rows)
                 state: fvec):  # out (L*H*W,) flat
         if ti.static(not gpu):
-            ti.loop_config(block_dim=1)  # one tile per CPU task: tiles are heavy and uneven
-            for t in range(tile_start.shape[0] - 1):
-                x0, y0 = (t % tiles_x) * tile, (t // tiles_x) * tile
-                x1, y1 = ti.min(x0 + tile, width), ti.min(y0 + tile, height)
+            ti.loop_config(block_dim=1)  # one task per layer and band: heavy and uneven
+            for task in range((tile_start.shape[0] - 1) * n_layers * ((tile + rows - 1) // rows)):
+                lay, t, x0, x1, y0, y1 = band_of(task, rows, tiles_x, width, height)
                 start, end = tile_start[t], tile_start[t + 1]
-                for l, py, px in ti.ndrange(n_layers, (y0, y1), (x0, x1)):
-                    state[(l * height + py) * width + px] = fresh_state()
-                # The tile is finished once every pixel of every layer has stopped (opaque maps).
-                n_open = n_layers * (x1 - x0) * (y1 - y0)
+                for py, px in ti.ndrange((y0, y1), (x0, x1)):
+                    state[(lay * height + py) * width + px] = fresh_state()
+                # The band is finished once all its pixels have stopped (opaque maps).
+                n_open = (x1 - x0) * (y1 - y0)
                 k = start
                 while k < end and n_open > 0:
                     g = pairs[k]
                     kl = ti.cast(k - start, real)
                     for l in ti.static(range(n_layers)):
                         gd = gdata[l, g]
-                        if gd[4] > 0:
+                        if l == lay and touches_rows(gd, y0, y1):
                             u, v, o = gd[0], gd[1], gd[5]
                             add = contrib(gd)
                             inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey, qy, m = _box(
@@ -229,6 +256,7 @@ def raster_kernels(cfg: KernelConfig):
                  pairs: iarr1,  # (P,)
                  gdata: gvec,  # (L,N)
                  width: ti.i32, height: ti.i32, tiles_x: ti.i32,
+                 rows: ti.i32,  # rows per CPU task (band_rows)
                  state: fvec,  # (L*H*W,) flat, from forward
                  g_vals: v3arr3,  # (L,H,W,3) dL/d rendered values
                  g_alpha: arr3,  # (L,H,W) dL/d alpha
@@ -237,23 +265,22 @@ def raster_kernels(cfg: KernelConfig):
                  bstate: bvec,  # scratch (L*H*W,) flat (CPU path)
                  g_out: ovec):  # out (L,N) zeroed
         if ti.static(not gpu):
-            ti.loop_config(block_dim=1)  # one tile per CPU task: tiles are heavy and uneven
-            for t in range(tile_start.shape[0] - 1):
-                x0, y0 = (t % tiles_x) * tile, (t // tiles_x) * tile
-                x1, y1 = ti.min(x0 + tile, width), ti.min(y0 + tile, height)
+            ti.loop_config(block_dim=1)  # one task per layer and band: heavy and uneven
+            for task in range((tile_start.shape[0] - 1) * n_layers * ((tile + rows - 1) // rows)):
+                lay, t, x0, x1, y0, y1 = band_of(task, rows, tiles_x, width, height)
                 start, end = tile_start[t], tile_start[t + 1]
                 n_live = 0  # pairs in front of the deepest stop: later ones touch no pixel
-                for l, py, px in ti.ndrange(n_layers, (y0, y1), (x0, x1)):
-                    bs = pixel_bstate(state, g_vals, g_alpha, g_depth, l, py, px, height, width)
-                    bstate[(l * height + py) * width + px] = bs
+                for py, px in ti.ndrange((y0, y1), (x0, x1)):
+                    bs = pixel_bstate(state, g_vals, g_alpha, g_depth, lay, py, px, height, width)
+                    bstate[(lay * height + py) * width + px] = bs
                     n_live = ti.max(n_live, ti.min(ti.cast(bs[7], ti.i32), end - start))
                 for kk in range(n_live):
                     k = start + n_live - 1 - kk  # back to front
                     g = pairs[k]
                     kl = ti.cast(k - start, real)
-                    for l in ti.static(range(n_layers)):
+                    for l in ti.static(range(n_layers)):  # static: depth is compiled per layer
                         gd = gdata[l, g]
-                        if gd[4] > 0:
+                        if l == lay and touches_rows(gd, y0, y1):
                             u, v, o = gd[0], gd[1], gd[5]
                             acc = ti.Vector([0.0] * GOUT, dt=real)
                             inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey, qy, m = _box(
@@ -274,10 +301,11 @@ def raster_kernels(cfg: KernelConfig):
                                 ey, qy = ey * qy, qy * m
                             acc = finish(acc, inv, gd[3])
                             rc = rect[g]
-                            if (rc[2] - rc[0]) * (rc[3] - rc[1]) == 1:
-                                g_out[l, g] = acc  # no other tile has it: a plain store
+                            fy0, fy1 = _row_span(0, height, v, gd[4])  # all its rows in the image
+                            if (rc[2] - rc[0]) * (rc[3] - rc[1]) == 1 and y0 <= fy0 and fy1 < y1:
+                                g_out[l, g] = acc  # no other tile or band has it: a plain store
                             else:
-                                g_out[l, g] += acc  # one atomic add per Gaussian and tile
+                                g_out[l, g] += acc  # one atomic add per Gaussian and band
         else:
             ti.loop_config(block_dim=block)
             for idx in range((tile_start.shape[0] - 1) * block):
