@@ -4,7 +4,9 @@ import pytest
 import torch
 
 from panotaichi.kernels import render, render_dense
-from tests.test_kernels import PATHS, assert_stopping_fires, make_scene, opaque_wall_scene
+from panotaichi.kernels.config import KernelConfig
+from panotaichi.kernels.rasterize import band_rows
+from tests.test_kernels import PATHS, assert_forward_matches, assert_stopping_fires, make_scene, opaque_wall_scene
 
 NAMES = ("means_cam", "rgb", "radius", "opacity", "sem", "sem_radius", "sem_opacity", "K")
 
@@ -127,3 +129,17 @@ def test_means_only_gradient_path(pixel_threads):
                for o in out if o is not None)
     loss.backward()
     assert torch.allclose(means.grad, full[0], rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("width,height,rows", [(37, 27, 1), (160, 96, 2), (272, 256, 8)])
+def test_cpu_row_bands_forward_and_grads_match_twin(width, height, rows):
+    """The CPU path splits tiles into row bands until Taichi's pool has enough tasks: one-row
+    bands on small images, wider ones on larger (whole tiles from 512 tiles on). All must agree
+    with the twin, forward and backward (Gaussians crossing band edges included)."""
+    n_tiles = -(-width // 16) * -(-height // 16)
+    assert band_rows(KernelConfig(), n_tiles) == rows  # the case exercises the band size it names
+    tensors, K = make_scene(300, seed=23, dtype=torch.float64, radius=(0.05, 0.3))
+    K = K.clone()
+    K[0, 0], K[1, 1], K[0, 2], K[1, 2] = 3.0 * width, 3.0 * width, width / 2, height / 2
+    assert_forward_matches(tensors, K, width, height, False, tol=1e-9)
+    assert_grads_match(tensors, K, width, height, False)
