@@ -9,6 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+from panotaichi.backend import ARCHES
+
 DEFAULT_SCENE = Path("recordings") / "demo-scene"
 # Fewer iterations than the replica preset so that the demo ends in a few minutes on 2 CPU cores.
 DEMO_SETTINGS = ("tracking.iterations=20", "mapping.iterations=20", "panoptic.iterations=20",
@@ -21,15 +23,14 @@ def add_parser(subparsers) -> None:
         description="Make a small synthetic RGB-D scene with panoptic labels (`panotaichi synth`, cached in "
                     f"{DEFAULT_SCENE}/), run `panotaichi stream --eval` on it, and print where the run folder "
                     "and its recording are and the scores. Demo settings: " + " ".join(DEMO_SETTINGS) +
-                    " (later --set options win).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--scene", default=str(DEFAULT_SCENE), metavar="DIR", help="where the demo scene is cached")
-    p.add_argument("--frames", type=int, default=60, help="frames of the demo scene")
-    p.add_argument("--size", default="160x120", metavar="WxH", help="image size of the demo scene")
-    p.add_argument("--seed", type=int, default=0, help="scene seed")
+                    " (later --set options win).")
+    p.add_argument("--scene", default=str(DEFAULT_SCENE), metavar="DIR", help=f"where the demo scene is cached (default: {DEFAULT_SCENE})")
+    p.add_argument("--frames", type=int, default=60, help="frames of the demo scene (default: 60)")
+    p.add_argument("--size", default="160x120", metavar="WxH", help="image size of the demo scene (default: 160x120)")
+    p.add_argument("--seed", type=int, default=0, help="scene seed (default: 0)")
     p.add_argument("--out", default=None, metavar="RUN",
                    help="run folder (default: recordings/demo-<YYYYmmdd-HHMMSS>)")
-    p.add_argument("--arch", default=None, choices=("auto", "cpu", "cuda", "vulkan"),
+    p.add_argument("--arch", default=None, choices=ARCHES,
                    help="Taichi backend (default: auto)")
     p.add_argument("--sequential", action="store_true", help="run the stages in one thread")
     p.add_argument("--spawn", action="store_true", help="also open a live Rerun viewer")
