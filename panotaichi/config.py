@@ -58,6 +58,7 @@ class TrackingConfig:
     normalize_by_silhouette: bool = True  # compare depth/alpha, colour/alpha (unbiased where alpha < 1)
     coarse_iterations: int = 0  # of `iterations`, run first at 1/coarse_factor resolution (coarse-to-fine)
     coarse_factor: int = 2
+    cull_margin: float = 0.1  # render only Gaussians within this share of the image size of the view; 0 = all
     use_gt_poses: bool = False  # mapping-only run on the dataset's poses (--gt-poses)
 
 

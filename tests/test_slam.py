@@ -19,7 +19,8 @@ from panotaichi.map import GaussianMap
 from panotaichi.slam.keyframes import Keyframes, View, view_of
 from panotaichi.slam.mapping import prune_mask
 from panotaichi.slam.pose import constant_velocity, quat_to_rotmat_torch, rotation_angle_deg
-from panotaichi.slam.tracking import downsampled, track_frame
+from panotaichi.slam.tracking import downsampled, near_view, render_snapshot, track_frame
+from panotaichi.slam.pose import world_to_camera
 from panotaichi.synth.generate import synth_scene
 from panotaichi.types import Frame, Intrinsics, RenderOutput
 
@@ -192,6 +193,31 @@ def test_tracking_recovers_a_perturbed_pose(frames):
     assert np.linalg.norm(start[:3, 3] - truth[:3, 3]) > 0.02 and rotation_angle_deg(start[:3, :3].T @ truth[:3, :3]) > 0.7
     assert np.linalg.norm(pose[:3, 3] - truth[:3, 3]) < 0.002
     assert rotation_angle_deg(pose[:3, :3].T @ truth[:3, :3]) < 0.1
+
+
+def test_near_view_renders_what_the_whole_map_renders(frames):
+    """Tracking renders only the Gaussians near the predicted view: at that pose and at poses a
+    tracking correction away, the subset's render equals the whole map's; Gaussians behind and
+    beside the camera were there to be dropped."""
+    intr, fs = frames
+    core = SlamCore(_fast(mapping={"iterations": 5}), intr)
+    for f in fs[:6:5]:  # frames 0 and 5: the map spreads beyond either view
+        core.track(f)
+        core.map(f, f.pose_gt)
+    snap = core._snapshot
+    start = fs[0].pose_gt @ make_pose(quat_to_rotmat(np.array([0.0, 0.6, 0.0, 1.0])), np.zeros(3))
+    base = world_to_camera(snap.means, start)
+    sub, sub_base = near_view(snap, base, intr, 0.1)
+    assert 0 < sub_base.shape[0] < base.shape[0]
+    assert bool((base[:, 2] < 0).any())  # some of the map is behind this camera
+    for moved in (np.zeros(3), np.array([0.02, -0.015, 0.01])):
+        R = torch.as_tensor(quat_to_rotmat(np.array([0.004, -0.003, 0.002, 1.0])), dtype=torch.float32)
+        t = torch.as_tensor(moved, dtype=torch.float32)
+        full = render_snapshot(snap, base @ R.T + t, intr)
+        part = render_snapshot(sub, sub_base @ R.T + t, intr)
+        assert float(full.alpha.mean()) > 0.2  # the view sees the map (a third of it)
+        for a, b in zip(full[:3], part[:3]):
+            assert torch.allclose(a, b, atol=1e-6)
 
 
 def test_downsampled_view_keeps_the_camera():

@@ -92,12 +92,12 @@ def depth_order(z: torch.Tensor, n_tiles: torch.Tensor) -> torch.Tensor:
     z (N,) depths; n_tiles (N,) tiles each Gaussian touches (0 where culled).
     """
     itype = torch.int32 if z.dtype == torch.float32 else torch.int64
-    # Visible Gaussians have z > NEAR > 0, whose bit patterns sort like the values; the others
-    # get the largest key and land at the end, where they are cut off (no compaction pass).
-    visible = n_tiles > 0
-    bits = torch.where(visible, z.view(itype), torch.iinfo(itype).max)
-    order = torch.sort(bits, stable=True).indices[:int(visible.sum())]
-    return order.to(torch.int32)
+    # Only the visible ones are sorted: a SLAM map seen from one of its views is mostly
+    # behind or beside the camera (a third of 300k visible, sort 9 -> 3 ms). Visible Gaussians
+    # have z > NEAR > 0, whose bit patterns sort like the values.
+    ids = (n_tiles > 0).nonzero()[:, 0]
+    perm = torch.sort(z[ids].view(itype), stable=True).indices
+    return ids[perm].to(torch.int32)
 
 
 def bin_pairs(cfg: KernelConfig, rect: torch.Tensor, z: torch.Tensor, n_tiles_total: int,

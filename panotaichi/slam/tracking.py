@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from panotaichi.config import TrackingConfig
 from panotaichi.geometry import invert_pose, make_pose
 from panotaichi.kernels import render
+from panotaichi.kernels.config import NEAR, TILE
 from panotaichi.map.gaussians import MapSnapshot
 from panotaichi.slam.keyframes import View
 from panotaichi.slam.losses import masked_l1
@@ -33,11 +34,39 @@ class TrackResult(NamedTuple):
     seconds: float
 
 
-def render_snapshot(snap: MapSnapshot, means_cam: torch.Tensor, intr: Intrinsics, layers: str = "color"):
+def render_snapshot(snap: MapSnapshot, means_cam: torch.Tensor, intr: Intrinsics, layers: str = "color",
+                    tile: int = TILE):
     """Render a snapshot whose centres are already in the camera frame: means_cam (N,3)."""
     K = torch.as_tensor(intr.K, dtype=means_cam.dtype, device=means_cam.device)
     return render(means_cam, snap.colors, snap.radius, snap.opacity, snap.sem, snap.sem_radius,
-                  snap.sem_opacity, K, intr.width, intr.height, layers=layers)
+                  snap.sem_opacity, K, intr.width, intr.height, layers=layers, tile=tile)
+
+
+def near_view(snap: MapSnapshot, base: torch.Tensor, intr: Intrinsics, margin: float
+              ) -> tuple[MapSnapshot, torch.Tensor]:
+    """The Gaussians that can reach the image while the camera moves by a tracking correction
+    (margin > 0), or at all (margin 0); differentiable through the selection.
+
+    base (N,3): centres in the (predicted) camera. A Gaussian is kept when its widest possible
+    footprint (3.4 screen radii: the culling radius at opacity 0.99 is 3.33) comes within
+    margin * max(width, height) pixels of the image, or when it lies near the camera plane
+    (z in (-0.1 m, NEAR]), from where a small move could bring it in front. The rest cost
+    projection and sorting on every iteration and never contribute: tracking renders a
+    third of a 300k map at 320x240 (measured on the synthetic scene), 25 ms a step saved.
+    """
+    with torch.no_grad():
+        z = base[:, 2]
+        front = z > NEAR
+        zs = torch.where(front, z, torch.ones_like(z))
+        u = intr.fx * base[:, 0] / zs + intr.cx
+        v = intr.fy * base[:, 1] / zs + intr.cy
+        reach = 3.4 * 0.5 * (intr.fx + intr.fy) * torch.maximum(snap.radius, snap.sem_radius) / zs
+        reach = reach + margin * max(intr.width, intr.height) + 1.0  # + 1: the kernels' CULL_PAD
+        inside = (u + reach > 0) & (u - reach < intr.width - 1) & (v + reach > 0) & (v - reach < intr.height - 1)
+        keep = torch.where(front, inside, z > -0.1).nonzero()[:, 0]
+    if keep.numel() == base.shape[0]:
+        return snap, base
+    return MapSnapshot(*(t[keep] for t in snap)), base[keep]
 
 
 def tracking_loss(out, view: View, cfg: TrackingConfig) -> torch.Tensor:
@@ -71,8 +100,10 @@ def downsampled(view: View, intr: Intrinsics, factor: int) -> tuple[View, Intrin
 
 
 def _refine(snap: MapSnapshot, base: torch.Tensor, view: View, intr: Intrinsics, cfg: TrackingConfig,
-            iterations: int, dq0: torch.Tensor, dt0: torch.Tensor) -> tuple[float, torch.Tensor, torch.Tensor, int]:
-    """Adam on a pose correction (dq, dt) from (dq0, dt0). base (N,3): centres in the predicted camera.
+            iterations: int, dq0: torch.Tensor, dt0: torch.Tensor, full_width: int
+            ) -> tuple[float, torch.Tensor, torch.Tensor, int]:
+    """Adam on a pose correction (dq, dt) from (dq0, dt0). base (N,3): centres in the predicted
+    camera; full_width: the image width at full resolution (intr may be a coarse level).
     Returns (best loss, its dq, its dt, iterations run)."""
     dq = dq0.clone().requires_grad_(True)
     dt = dt0.clone().requires_grad_(True)
@@ -85,9 +116,12 @@ def _refine(snap: MapSnapshot, base: torch.Tensor, view: View, intr: Intrinsics,
     opt = adam()
     best = (math.inf, dq0.clone(), dt0.clone())
     since_best, decays, it = 0, 0, 0
+    # Keep the tile count (and so the CPU tasks per kernel) at a coarse level: with 16-pixel
+    # tiles a 160x120 render held 4x the Gaussians per tile and cost 85% of the full one.
+    tile = max(4, TILE * intr.width // full_width)
     for it in range(1, iterations + 1):
         R = quat_to_rotmat_torch(dq)
-        out = render_snapshot(snap, base @ R.T + dt, intr)
+        out = render_snapshot(snap, base @ R.T + dt, intr, tile=tile)
         loss = tracking_loss(out, view, cfg)
         value = float(loss.detach())
         if not math.isfinite(value):
@@ -122,14 +156,16 @@ def track_frame(snap: MapSnapshot, view: View, init_c2w: np.ndarray, intr: Intri
     Returns (best c2w, best full-resolution loss, iterations run)."""
     with torch.no_grad():
         base = world_to_camera(snap.means, init_c2w)  # (N,3) in the predicted camera frame
+    if cfg.cull_margin > 0:
+        snap, base = near_view(snap, base, intr, cfg.cull_margin)
     q = torch.tensor([0.0, 0.0, 0.0, 1.0], device=base.device)
     t = torch.zeros(3, device=base.device)
     coarse = min(cfg.coarse_iterations, cfg.iterations) if cfg.coarse_factor > 1 else 0
     done = 0
     if coarse:
         small, small_intr = downsampled(view, intr, cfg.coarse_factor)
-        loss, q, t, done = _refine(snap, base, small, small_intr, cfg, coarse, q, t)
-    loss, q, t, fine = _refine(snap, base, view, intr, cfg, cfg.iterations - coarse, q, t)
+        loss, q, t, done = _refine(snap, base, small, small_intr, cfg, coarse, q, t, intr.width)
+    loss, q, t, fine = _refine(snap, base, view, intr, cfg, cfg.iterations - coarse, q, t, intr.width)
     with torch.no_grad():
         R = quat_to_rotmat_torch(q).double().cpu().numpy()
     delta = make_pose(R, t.double().cpu().numpy())  # predicted camera -> refined camera
