@@ -143,6 +143,8 @@ def _refine(snap: MapSnapshot, base: torch.Tensor, view: View, intr: Intrinsics,
                     dt.copy_(best[2])
                 opt = adam()
                 continue
+        if it == iterations:  # the step would give a pose that is never scored: skip its backward
+            break
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
