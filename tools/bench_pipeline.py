@@ -1,12 +1,14 @@
 """Threaded against sequential pipeline on one synthetic scene: frames/s and ATE of each.
 
     .venv/bin/python tools/bench_pipeline.py [--frames 60] [--size 160x120] [--modes threaded,sequential]
-                                             [--set SECTION.FIELD=VALUE ...] [--json OUT]
+                                             [--repeats 3] [--set SECTION.FIELD=VALUE ...] [--json OUT]
 
 Modes: `threaded` (stages in threads, tracking of t+1 overlapping mapping of t), `no-overlap`
 (threads, but tracking waits for the previous frame's mapping), `sequential` (one thread).
 The scene is the demo's (cached under recordings/); the run settings are the demo's plus --set.
-A 3-frame warm-up run compiles the kernels first so that no mode pays for compilation.
+A 3-frame warm-up run compiles the kernels first so that no mode pays for compilation. With
+--repeats N the modes take turns N times (T S T S ...: a drift in the machine's speed hits both)
+and the table gives each mode's median, with the ratio of medians to the first mode.
 
     .venv/bin/python tools/bench_pipeline.py --gil-probe
 
@@ -38,6 +40,12 @@ MODES = {
     "no-overlap": {"pipeline": {"sequential": False, "overlap": False}},
     "sequential": {"pipeline": {"sequential": True}},
 }
+
+
+def _median_run(rs: list) -> dict:
+    """The run with the median frames/s (the lower middle one of an even count), whole: its ATE
+    and stage times belong to it."""
+    return sorted(rs, key=lambda r: r["fps"])[(len(rs) - 1) // 2]
 
 
 def gil_probe() -> str:
@@ -86,6 +94,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--modes", default="threaded,sequential")
     ap.add_argument("--arch", default="cpu")
+    ap.add_argument("--repeats", type=int, default=1, help="runs per mode, taking turns")
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--json", default=None, help="also write the results here")
     ap.add_argument("--gil-probe", action="store_true", help="only run the GIL probe (see above)")
@@ -102,28 +111,34 @@ def main() -> int:
     scene = demo_scene(ROOT / "recordings" / f"bench-scene-{args.frames}-{args.size}-{args.seed}", args.frames,
                        args.size, args.seed, progress=False)
     base = load_config(preset="replica", overrides=parse_set([*DEMO_SETTINGS, *args.set]))
-    results = {}
+    runs: dict[str, list[dict]] = {mode: [] for mode in modes}
     with tempfile.TemporaryDirectory() as tmp:
         warm = apply_overrides(base, {"reader": {"max_frames": 3}})
         run(scene, warm, Path(tmp) / "warmup", progress=False)
-        for mode in modes:
-            cfg = apply_overrides(base, MODES[mode])
-            out = Path(tmp) / mode
-            m = run(scene, cfg, out, progress=True)
-            ev = evaluate_run(out, scene, cfg.reader, cfg.eval, progress=False)
-            results[mode] = {"fps": m["fps"], "seconds": m["seconds"], "frames": m["frames"],
-                             "ate_rmse_cm": ev.get("ate_rmse_cm"), "psnr": ev.get("psnr"), "pq": ev.get("pq"),
-                             "miou": ev.get("miou"), "seconds_per_frame": m["seconds_per_frame"]}
+        for rep in range(max(1, args.repeats)):
+            for mode in modes:
+                cfg = apply_overrides(base, MODES[mode])
+                out = Path(tmp) / f"{mode}-{rep}"
+                m = run(scene, cfg, out, progress=True)
+                ev = evaluate_run(out, scene, cfg.reader, cfg.eval, progress=False)
+                runs[mode].append({"fps": m["fps"], "seconds": m["seconds"], "frames": m["frames"],
+                                   "ate_rmse_cm": ev.get("ate_rmse_cm"), "psnr": ev.get("psnr"),
+                                   "pq": ev.get("pq"), "miou": ev.get("miou"),
+                                   "seconds_per_frame": m["seconds_per_frame"]})
+    med = {mode: _median_run(rs) for mode, rs in runs.items()}
     print(f"\n{args.frames} frames at {args.size}, Taichi on {info.arch} ({info.device}); settings: "
-          f"{' '.join([*DEMO_SETTINGS, *args.set])}")
-    print(f"{'mode':<12}{'frames/s':>10}{'ATE cm':>9}{'PSNR':>8}{'PQ':>8}{'mIoU':>8}   s/frame per stage")
-    for mode, r in results.items():
+          f"{' '.join([*DEMO_SETTINGS, *args.set])}; median of {max(1, args.repeats)} run(s) per mode")
+    print(f"{'mode':<12}{'frames/s':>10}{'x first':>9}{'ATE cm':>9}{'PSNR':>8}{'PQ':>8}{'mIoU':>8}"
+          f"   frames/s of each run; s/frame per stage (median run)")
+    first = med[modes[0]]["fps"]
+    for mode, r in med.items():
         stages = " ".join(f"{k}={v:.2f}" for k, v in r["seconds_per_frame"].items())
+        each = ",".join(f"{x['fps']:.3f}" for x in runs[mode])
         fmt = lambda v, f: format(v, f) if v is not None else "-"  # noqa: E731
-        print(f"{mode:<12}{r['fps']:>10.3f}{fmt(r['ate_rmse_cm'], '>9.2f')}{fmt(r['psnr'], '>8.2f')}"
-              f"{fmt(r['pq'], '>8.2f')}{fmt(r['miou'], '>8.2f')}   {stages}")
+        print(f"{mode:<12}{r['fps']:>10.3f}{r['fps'] / first:>9.3f}{fmt(r['ate_rmse_cm'], '>9.2f')}"
+              f"{fmt(r['psnr'], '>8.2f')}{fmt(r['pq'], '>8.2f')}{fmt(r['miou'], '>8.2f')}   {each}; {stages}")
     if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
+        Path(args.json).write_text(json.dumps({"median": med, "runs": runs}, indent=2) + "\n")
     return 0
 
 
