@@ -51,18 +51,22 @@ def _forward_job(cfg: KernelConfig, means, radius, opacity, vals, k4, width, hei
     """Stages 1-3. Returns (state (L,H,W,FSTATE), saved for backward)."""
     gdata, rect, tile_start, pairs = project_and_bin(cfg, means, radius, opacity, vals, k4, width,
                                                      height)
+    # The records in pair order, (L,P,GDATA): the rasterizer then reads them one after another
+    # (each CPU band and the backward walk a tile's list again) instead of one random
+    # Gaussian id at a time.
+    sorted_gdata = gdata.index_select(1, pairs.long())
     state = torch.empty(radius.shape[0], height, width, FSTATE, dtype=means.dtype,
                         device=means.device)
-    raster_kernels(cfg)[0](tile_start, pairs, gdata, width, height, -(-width // cfg.tile),
+    raster_kernels(cfg)[0](tile_start, sorted_gdata, width, height, -(-width // cfg.tile),
                            band_rows(cfg, tile_start.shape[0] - 1), state.view(-1, FSTATE))
-    return state, (gdata, rect, tile_start, pairs)
+    return state, (sorted_gdata, rect, tile_start, pairs)
 
 
 def _backward_job(cfg: KernelConfig, means, radius, k4, width, height, saved, state, g_vals,
                   g_depth, g_alpha):
     """Stage 4 then the projection's backward. g_vals (L,H,W,3), g_depth (H,W) or None,
     g_alpha (L,H,W). Returns (g_means (N,3), g_radius (L,N), g_out (L,N,GOUT))."""
-    gdata, rect, tile_start, pairs = saved
+    sorted_gdata, rect, tile_start, pairs = saved
     # The CPU path keeps per-pixel scratch; the GPU path keeps it in registers.
     scratch = state[..., 0].numel() if not cfg.gpu else 1
     bstate = torch.empty(scratch, BSTATE, dtype=means.dtype, device=means.device)
@@ -70,7 +74,7 @@ def _backward_job(cfg: KernelConfig, means, radius, k4, width, height, saved, st
         g_depth = torch.zeros(1, 1, dtype=means.dtype, device=means.device)
     g_out = torch.zeros(radius.shape[0], means.shape[0], GOUT, dtype=means.dtype,
                         device=means.device)
-    raster_kernels(cfg)[1](tile_start, pairs, gdata, width, height, -(-width // cfg.tile),
+    raster_kernels(cfg)[1](tile_start, pairs, sorted_gdata, width, height, -(-width // cfg.tile),
                            band_rows(cfg, tile_start.shape[0] - 1), state.view(-1, FSTATE),
                            g_vals, g_alpha, g_depth, rect, bstate, g_out)
     g_means = torch.zeros_like(means)

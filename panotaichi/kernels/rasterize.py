@@ -133,8 +133,7 @@ def raster_kernels(cfg: KernelConfig):
 
     @ti.kernel
     def forward(tile_start: iarr1,  # (T+1,) pair range of each tile
-                pairs: iarr1,  # (P,) Gaussian ids sorted by (tile, depth)
-                gdata: gvec,  # (L,N) records from project
+                gdata: gvec,  # (L,P) records from project in pair order: by (tile, depth)
                 width: ti.i32, height: ti.i32, tiles_x: ti.i32,
                 rows: ti.i32,  # rows per CPU task (band_rows)
                 state: fvec):  # out (L*H*W,) flat
@@ -149,33 +148,31 @@ def raster_kernels(cfg: KernelConfig):
                 n_open = (x1 - x0) * (y1 - y0)
                 k = start
                 while k < end and n_open > 0:
-                    g = pairs[k]
                     kl = ti.cast(k - start, real)
-                    for l in ti.static(range(n_layers)):
-                        gd = gdata[l, g]
-                        if l == lay and touches_rows(gd, y0, y1):
-                            u, v, o = gd[0], gd[1], gd[5]
-                            add = contrib(gd)
-                            inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey, qy, m = _box(
-                                x0, x1, y0, y1, u, v, gd[4], gd[3])
-                            for py in range(ry0, ry1 + 1):
-                                ex, qx = ex0, qx0
-                                row = (l * height + py) * width
-                                for px in range(rx0, rx1 + 1):
-                                    e, ex, qx = _step(recur, ex, qx, ey, m, px - u, py - v, inv)
-                                    a = ti.min(ALPHA_MAX, o * e)
-                                    if a >= ALPHA_MIN:
-                                        st = state[row + px]
-                                        if kl < st[6]:
-                                            tn = st[0] * (1.0 - a)
-                                            if tn < T_MIN:
-                                                st[6] = kl
-                                                n_open -= 1
-                                            else:
-                                                st += (a * st[0]) * add
-                                                st[0] = tn
-                                            state[row + px] = st
-                                ey, qy = ey * qy, qy * m
+                    gd = gdata[lay, k]
+                    if touches_rows(gd, y0, y1):
+                        u, v, o = gd[0], gd[1], gd[5]
+                        add = contrib(gd)
+                        inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey, qy, m = _box(
+                            x0, x1, y0, y1, u, v, gd[4], gd[3])
+                        for py in range(ry0, ry1 + 1):
+                            ex, qx = ex0, qx0
+                            row = (lay * height + py) * width
+                            for px in range(rx0, rx1 + 1):
+                                e, ex, qx = _step(recur, ex, qx, ey, m, px - u, py - v, inv)
+                                a = ti.min(ALPHA_MAX, o * e)
+                                if a >= ALPHA_MIN:
+                                    st = state[row + px]
+                                    if kl < st[6]:
+                                        tn = st[0] * (1.0 - a)
+                                        if tn < T_MIN:
+                                            st[6] = kl
+                                            n_open -= 1
+                                        else:
+                                            st += (a * st[0]) * add
+                                            st[0] = tn
+                                        state[row + px] = st
+                            ey, qy = ey * qy, qy * m
                     k += 1
         else:
             ti.loop_config(block_dim=block)
@@ -186,7 +183,7 @@ def raster_kernels(cfg: KernelConfig):
                     for l in ti.static(range(n_layers)):
                         st = fresh_state()
                         for k in range(start, tile_start[t + 1]):
-                            gd = gdata[l, pairs[k]]
+                            gd = gdata[l, k]
                             if gd[4] > 0:
                                 inv = 0.5 / (gd[3] * gd[3])
                                 a = ti.min(ALPHA_MAX, gd[5] * ti.exp(
@@ -253,8 +250,8 @@ def raster_kernels(cfg: KernelConfig):
 
     @ti.kernel
     def backward(tile_start: iarr1,  # (T+1,)
-                 pairs: iarr1,  # (P,)
-                 gdata: gvec,  # (L,N)
+                 pairs: iarr1,  # (P,) Gaussian ids sorted by (tile, depth)
+                 gdata: gvec,  # (L,P) records in pair order, as forward
                  width: ti.i32, height: ti.i32, tiles_x: ti.i32,
                  rows: ti.i32,  # rows per CPU task (band_rows)
                  state: fvec,  # (L*H*W,) flat, from forward
@@ -276,11 +273,11 @@ def raster_kernels(cfg: KernelConfig):
                     n_live = ti.max(n_live, ti.min(ti.cast(bs[7], ti.i32), end - start))
                 for kk in range(n_live):
                     k = start + n_live - 1 - kk  # back to front
-                    g = pairs[k]
                     kl = ti.cast(k - start, real)
+                    gd = gdata[lay, k]
                     for l in ti.static(range(n_layers)):  # static: depth is compiled per layer
-                        gd = gdata[l, g]
                         if l == lay and touches_rows(gd, y0, y1):
+                            g = pairs[k]
                             u, v, o = gd[0], gd[1], gd[5]
                             acc = ti.Vector([0.0] * GOUT, dt=real)
                             inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey, qy, m = _box(
@@ -317,7 +314,7 @@ def raster_kernels(cfg: KernelConfig):
                         stop = ti.min(tile_start[t + 1], start + ti.cast(bs[7], ti.i32))
                         for kk in range(stop - start):
                             g = pairs[stop - 1 - kk]  # back to front from the last contributor
-                            gd = gdata[l, g]
+                            gd = gdata[l, stop - 1 - kk]
                             if gd[4] > 0:
                                 inv = 0.5 / (gd[3] * gd[3])
                                 dx, dy = px - gd[0], py - gd[1]
