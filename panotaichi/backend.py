@@ -7,6 +7,7 @@ it hands `fn` to the owner and waits for the result, re-raising its exception.
 
 from __future__ import annotations
 
+import atexit
 import os
 import queue
 import threading
@@ -31,12 +32,24 @@ _jobs: "queue.SimpleQueue[tuple]" = queue.SimpleQueue()
 
 def _owner_loop() -> None:
     while True:
-        fn, args, kwargs, fut = _jobs.get()
+        job = _jobs.get()
+        if job is None:  # _shutdown
+            return
+        fn, args, kwargs, fut = job
         if fut.set_running_or_notify_cancel():
             try:
                 fut.set_result(fn(*args, **kwargs))
             except BaseException as e:  # handed back to the caller, which re-raises
                 fut.set_exception(e)
+
+
+def _shutdown() -> None:
+    """At interpreter exit: the owner finishes the launches queued so far, then stops. A kernel
+    still running while Python tears down can abort the process ("terminate called without an
+    active exception", seen once after a Ctrl-C), so the exit waits for it, a minute at most."""
+    if _owner is not None and _owner.is_alive() and threading.current_thread() is not _owner:
+        _jobs.put(None)
+        _owner.join(timeout=60)
 
 
 def launch(fn, *args, **kwargs):
@@ -115,6 +128,7 @@ def init(arch: str = "auto", threads: int | None = None, offline_cache: bool = T
         threads = threads or os.cpu_count() or 1
         _owner = threading.Thread(target=_owner_loop, name="taichi-owner", daemon=True)
         _owner.start()
+        atexit.register(_shutdown)
         _info = launch(_ti_init, arch, threads, offline_cache, debug)
         return _info
 
