@@ -58,7 +58,7 @@ class TrackingConfig:
     normalize_by_silhouette: bool = True  # compare depth/alpha, colour/alpha (unbiased where alpha < 1)
     coarse_iterations: int = 0  # of `iterations`, run first at 1/coarse_factor resolution (coarse-to-fine)
     coarse_factor: int = 2
-    cull_margin: float = 0.1  # render only Gaussians within this share of the image size of the view; 0 = all
+    cull_margin: float = 0.1  # render the Gaussians within this share of the image size of the predicted view; 0 = all
     use_gt_poses: bool = False  # mapping-only run on the dataset's poses (--gt-poses)
 
 
@@ -132,6 +132,7 @@ class PipelineConfig:
     checkpoint_every: int = 25  # frames
     fail_at: str = ""  # "STAGE:FRAME" raises in that stage at that frame (tests crash safety)
     overlap: bool = True  # track frame t+1 while frame t is mapped (against the map before t)
+    shed_lifting: bool = True  # threaded: lift the newest of the frames waiting, skip the older
 
 
 @dataclass(frozen=True)

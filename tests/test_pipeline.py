@@ -47,7 +47,7 @@ def _expected(scene_dir) -> list[np.ndarray]:
 
 def test_threaded_and_sequential_same_results_threads_overlap(scene, tmp_path):
     made_t, made_s = [], []
-    m_t = run(scene, config(), tmp_path / "t", core_factory=factories(0.02, made_t)[0],
+    m_t = run(scene, config(pipeline__shed_lifting=False), tmp_path / "t", core_factory=factories(0.02, made_t)[0],
               lifter_factory=factories(0.02, made_t)[1], progress=False)
     m_s = run(scene, config(pipeline__sequential=True), tmp_path / "s", core_factory=factories(0.02, made_s)[0],
               lifter_factory=factories(0.02, made_s)[1], progress=False)
@@ -201,6 +201,52 @@ def test_runner_reraises_first_error_and_stops_every_thread():
         with pytest.raises(StageError, match="stage boom failed at frame 2: ValueError: bad frame"):
             Runner(frames(), [Slow(), Boom(), Slow()], sequential=sequential).run()
     assert threading.active_count() == before
+
+
+def test_threaded_runner_sheds_load_of_a_slow_stage_that_may():
+    """A slow stage with `sheds` skips the frames that newer ones wait behind, in threaded mode
+    only: every frame still reaches the end, in order, and the last one is processed."""
+    from panotaichi.types import Frame
+
+    class SlowLift:
+        name = "lifting"
+
+        def __init__(self):
+            self.sheds, self.done, self.skipped = True, [], []
+
+        def process(self, f):
+            time.sleep(0.02)
+            self.done.append(f.index)
+            return f
+
+        def skip(self, f):
+            self.skipped.append(f.index)
+            return f
+
+    class Collect:
+        name = "recording"
+
+        def __init__(self):
+            self.seen = []
+
+        def process(self, f):
+            self.seen.append(f.index)
+            return f
+
+    def frames(n=30):
+        for i in range(n):
+            yield Frame(i, i, float(i), f"f{i}", np.zeros((1, 1, 3), np.uint8), np.zeros((1, 1), np.float32), None)
+
+    for sequential in (False, True):
+        lift, out = SlowLift(), Collect()
+        runner = Runner(frames(), [lift, out], sequential=sequential, queue_size=4)
+        runner.run()
+        assert out.seen == list(range(30)) and runner.done == 30
+        assert sorted(lift.done + lift.skipped) == list(range(30)) and lift.done[-1] == 29
+        if sequential:
+            assert lift.skipped == []
+        else:  # the source outruns a 20 ms stage: frames wait, and all but the newest are skipped
+            assert len(lift.skipped) > 5, lift.skipped
 
 
 def test_skipped_frame_is_an_event_and_a_gap(scene, tmp_path):

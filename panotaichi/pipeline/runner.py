@@ -6,6 +6,11 @@ growing a queue. Sequential: one worker thread runs the source and every stage i
 modes call the very same `Stage.process` through `_call`, so timing, fault injection and the
 barrier behave identically; only the scheduling differs.
 
+Load shedding: a stage with `sheds = True` and a `skip(frame)` method, in threaded mode, skips
+the frames that newer ones wait behind and processes the newest (the last frame always gets
+processed). The lifting stage does this: on the CPU every stage shares the same cores, so the
+pipeline only outruns `--sequential` by doing less of the slowest, least urgent work.
+
 Barrier: after an item for which `barrier(item)` is true, the source emits nothing more until
 every stage has finished that item, then calls `on_barrier(item)` (a checkpoint sees a pipeline
 with nothing in flight).
@@ -156,20 +161,39 @@ class Runner:
         except BaseException as e:
             self._fail(name, frame if isinstance(frame, Frame) else None, e)
 
+    def _hand_on(self, outq: queue.Queue | None, item) -> bool:
+        """Pass an item to the next stage (or count it done after the last); False on stop."""
+        if outq is None:
+            if item is not _END:
+                self._finished_one()
+            return True
+        return self._put(outq, item)
+
     def _stage_loop(self, i: int, inq: queue.Queue, outq: queue.Queue | None) -> None:
         stage = self.stages[i]
+        sheds = getattr(stage, "sheds", False)
         frame = None
         try:
             while True:
                 frame = self._get(inq)
-                if frame is _END:
-                    if outq is not None:
-                        self._put(outq, _END)
-                    return
-                frame = self._call(stage, frame)
-                if outq is None:
-                    self._finished_one()
-                elif not self._put(outq, frame):
+                end = frame is _END
+                while sheds and not end:  # newer frames wait: this one is passed on skipped
+                    try:
+                        newer = inq.get_nowait()
+                    except queue.Empty:
+                        break
+                    if newer is _END:
+                        end = True
+                    elif not self._hand_on(outq, stage.skip(frame)):
+                        return
+                    else:
+                        frame = newer
+                if frame is not _END:
+                    frame = self._call(stage, frame)
+                    if not self._hand_on(outq, frame):
+                        return
+                if end:
+                    self._hand_on(outq, _END)
                     return
         except BaseException as e:
             self._fail(stage.name, frame if isinstance(frame, Frame) else None, e)

@@ -103,13 +103,21 @@ class LiftingStage:
     """Spatial-temporal lifting of the pseudo-labels into the map's semantic layer, over the views
     each mapping step optimised (the window: the current frame and its best-overlapping keyframes).
 
-    lifter None: the run is geometry only and this stage passes frames through.
+    lifter None: the run is geometry only and this stage passes frames through. sheds: in a
+    threaded run, frames that newer ones wait behind are skipped (see runner.py), so the
+    semantic layer falls behind the geometry instead of holding the pipeline back.
     """
 
     name = "lifting"
 
-    def __init__(self, lifter):
+    def __init__(self, lifter, sheds: bool = False):
         self.lifter = lifter
+        self.sheds = sheds and lifter is not None
+
+    def skip(self, frame: Frame) -> Frame:
+        _events(frame).append(("debug", f"frame {frame.index}: lifting skipped (newer frames waited)"))
+        frame.extras.setdefault("seconds", {})[self.name] = 0.0
+        return frame
 
     def process(self, frame: Frame) -> Frame:
         res = frame.extras["map"]
