@@ -44,10 +44,9 @@ def render_snapshot(snap: MapSnapshot, means_cam: torch.Tensor, intr: Intrinsics
 
 def near_view(snap: MapSnapshot, base: torch.Tensor, intr: Intrinsics, margin: float
               ) -> tuple[MapSnapshot, torch.Tensor]:
-    """The Gaussians that can reach the image while the camera moves by a tracking correction
-    (margin > 0), or at all (margin 0); differentiable through the selection.
+    """The Gaussians that can reach the image while the camera moves by a tracking correction.
 
-    base (N,3): centres in the (predicted) camera. A Gaussian is kept when its widest possible
+    base (N,3): centres in the predicted camera. A Gaussian is kept when its widest possible
     footprint (3.4 screen radii: the culling radius at opacity 0.99 is 3.33) comes within
     margin * max(width, height) pixels of the image, or when it lies near the camera plane
     (z in (-0.1 m, NEAR]), from where a small move could bring it in front. The rest cost
