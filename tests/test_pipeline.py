@@ -249,6 +249,37 @@ def test_threaded_runner_sheds_load_of_a_slow_stage_that_may():
             assert len(lift.skipped) > 5, lift.skipped
 
 
+def test_slow_lifting_is_shed_in_a_threaded_run(scene, tmp_path):
+    """With a lifter slower than tracking and mapping, a threaded run lifts fewer frames (always
+    the last), logs the skips as events, and still records every frame; --sequential lifts all."""
+    from tests.test_pipeline_fakes import FakeLifter
+
+    class SlowLifter(FakeLifter):
+        def lift(self, window):
+            time.sleep(0.15)
+            return super().lift(window)
+
+    for sequential in (False, True):
+        made = []
+
+        def lift_f(cfg, intrinsics, categories, gmap):
+            made.append(SlowLifter(cfg, intrinsics, categories, gmap))
+            return made[-1], None
+
+        out = tmp_path / f"seq{sequential}"
+        m = run(scene, config(pipeline__sequential=sequential), out, core_factory=factories()[0],
+                lifter_factory=lift_f, progress=False)
+        lifted = made[0].lifted
+        assert m["status"] == "complete" and m["frames"] == N and lifted[-1] == N - 1
+        rrd = RrdContents(out / "recording.rrd")
+        assert rrd.frames(f"{IMG}/render/instance", "SegmentationImage:buffer") == set(range(N))
+        skips = [t for t in rrd.texts() if "lifting skipped" in t]
+        if sequential:
+            assert lifted == list(range(N)) and not skips
+        else:
+            assert len(lifted) < N and len(skips) == N - len(lifted), (lifted, skips)
+
+
 def test_skipped_frame_is_an_event_and_a_gap(scene, tmp_path):
     import shutil
 
