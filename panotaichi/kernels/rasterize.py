@@ -17,6 +17,9 @@ element costs one address computation, where each scalar access costs its own (1
 inner loop, measured). The state arrays are flat, (L*H*W,) with index (l*H + py)*W + px, so that
 the inner loop adds px to a per-row base (5-8% faster than 3-D indexing, measured). Layer slots:
 see project.py. Both paths test alpha >= 1/255 exactly; the culling box only bounds where to look.
+The per-Gaussian records arrive in pair order (autograd.py gathers them after binning), so each
+task reads its tile's records one after another; the backward still takes the Gaussian ids
+(`pairs`) to know where to add each gradient.
 """
 
 import functools
