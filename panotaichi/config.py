@@ -34,6 +34,7 @@ class ReaderConfig:
     skip_bad_frames: bool = False
     prefetch: int = 4  # frames decoded ahead in the background
     replica_center_fix: bool = False  # cx,cy -= 0.5 (see shared/data/README.md)
+    register_color: bool = True  # 7-Scenes: resample colour into the depth camera (io/registration.py)
 
 
 @dataclass(frozen=True)

@@ -142,7 +142,7 @@ def test_layout_roundtrip(tmp_path, layout, writer, lossless):
     frames = make_frames(6)
     root = writer(tmp_path / f"rgbd_{layout}", frames)
     assert detect_layout(root) == layout
-    scene = open_scene(root, ReaderConfig())
+    scene = open_scene(root, ReaderConfig(register_color=False))  # 7-Scenes: colour as written
     assert scene.layout == layout and len(scene) == 6 and scene.has_poses
     assert scene.intrinsics == K
     got = list(scene)

@@ -51,6 +51,32 @@ def test_7scenes_redkitchen():
         assert f0.pseudo_labels.ids.shape == (480, 640)
 
 
+def colour_disagreement(fa, fb) -> float:
+    """Mean colour difference (0-1) of frame a's depth points and where the GT poses put them in b."""
+    K = fa.intrinsics
+    v, u = np.nonzero(fa.depth > 0)
+    z = fa.depth[v, u].astype(np.float64)
+    cam_a = np.linalg.inv(K.K) @ np.stack([u * z, v * z, z])
+    T = invert_pose(fb.pose_gt) @ fa.pose_gt
+    cam_b = T[:3, :3] @ cam_a + T[:3, 3:]
+    ub = np.round(cam_b[0] / cam_b[2] * K.fx + K.cx).astype(int)
+    vb = np.round(cam_b[1] / cam_b[2] * K.fy + K.cy).astype(int)
+    ok = (cam_b[2] > 0.1) & (ub >= 0) & (ub < K.width) & (vb >= 0) & (vb < K.height)
+    ok[ok] = np.abs(fb.depth[vb[ok], ub[ok]] - cam_b[2, ok]) < 0.05  # not occluded in b
+    diff = fa.color[v[ok], u[ok]].astype(np.float64) - fb.color[vb[ok], ub[ok]]
+    return float(np.abs(diff).mean() / 255)
+
+
+def test_7scenes_registered_colour_agrees_across_views():
+    root = require_shared("7scenes-redkitchen")
+    stored = open_scene(root, ReaderConfig(register_color=False))
+    registered = open_scene(root, ReaderConfig())
+    for a, b in ((0, 15), (200, 215)):
+        before = colour_disagreement(stored.frame(a), stored.frame(b))
+        after = colour_disagreement(registered.frame(a), registered.frame(b))
+        assert after < 0.85 * before, (a, b, before, after)
+
+
 def test_replica_office0_sample():
     root = require_shared("replica-office0-sample", "office0")
     scene = open_scene(root, ReaderConfig())

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from panotaichi.config import ReaderConfig
 from panotaichi.errors import ConfigError, InputError
-from panotaichi.io.layouts import FILE_LAYOUTS, ReplicaSource, Source
+from panotaichi.io.layouts import FILE_LAYOUTS, ReplicaSource, SevenScenesSource, Source
 from panotaichi.io.scene import Scene
 
 LAYOUTS = ("replica", "tum", "7scenes", "scannet", "mcap")
@@ -67,6 +67,8 @@ def _source(path: Path, layout: str, cfg: ReaderConfig) -> Source:
         raise InputError(f"a {layout} scene is a folder", path)
     if layout == "replica":
         return ReplicaSource(path, center_fix=cfg.replica_center_fix)
+    if layout == "7scenes":
+        return SevenScenesSource(path, register_color=cfg.register_color)
     return FILE_LAYOUTS[layout](path)
 
 

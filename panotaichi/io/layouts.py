@@ -20,6 +20,7 @@ from panotaichi.errors import InputError
 from panotaichi.geometry import make_pose, quat_to_rotmat
 from panotaichi.io.images import (check_pose, check_same_size, read_color, read_depth_png, read_pose_file,
                                   resize_color)
+from panotaichi.io.registration import SEVEN_SCENES_COLOR, register_color
 from panotaichi.types import Intrinsics
 
 
@@ -312,12 +313,17 @@ SEVEN_SCENES_DEFAULT = (585.0, 585.0, 320.0, 240.0)
 
 
 class SevenScenesSource(Source):
-    """Microsoft 7-Scenes: frame-%06d.color.{jpg,png}, .depth.png (mm; 0 and 65535 invalid), .pose.txt."""
+    """Microsoft 7-Scenes: frame-%06d.color.{jpg,png}, .depth.png (mm; 0 and 65535 invalid), .pose.txt.
+
+    The intrinsics are the depth camera's. With `register_color`, colour is resampled into the
+    depth camera (`SEVEN_SCENES_COLOR`): the Kinect's two sensors are not registered.
+    """
 
     layout = "7scenes"
 
-    def __init__(self, root: Path):
+    def __init__(self, root: Path, register_color: bool = False):
         self.root = root
+        self.register = register_color
         colors = _numbered(root, "frame-*.color.jpg") or _numbered(root, "frame-*.color.png")
         if not colors:
             raise InputError("not a 7-Scenes scene: no frame-%06d.color.jpg or .png", root)
@@ -326,7 +332,8 @@ class SevenScenesSource(Source):
         K = _read_matrix(path, 3, 3) if path.is_file() else None
         fx, fy, cx, cy = SEVEN_SCENES_DEFAULT if K is None else (K[0, 0], K[1, 1], K[0, 2], K[1, 2])
         self.intrinsics = Intrinsics(float(fx), float(fy), float(cx), float(cy), w, h)
-        self.details = {"camera": str(path) if K is not None else "7-Scenes default"}
+        self.details = {"camera": str(path) if K is not None else "7-Scenes default",
+                        "colour": "registered to depth" if register_color else "as stored"}
         self.entries = []
         for p in colors:
             stem = p.name.split(".")[0]  # frame-000012
@@ -341,6 +348,8 @@ class SevenScenesSource(Source):
         _check_native(color, self.intrinsics, e.color)
         depth = read_depth_png(e.depth, 1000.0, invalid=(0, 65535))
         check_same_size(color, depth, e.depth)
+        if self.register:
+            color = register_color(color, depth, self.intrinsics, SEVEN_SCENES_COLOR)
         return color, depth, read_pose_file(e.pose) if self.has_poses else None
 
 
