@@ -134,6 +134,7 @@ class PipelineConfig:
     fail_at: str = ""  # "STAGE:FRAME" raises in that stage at that frame (tests crash safety)
     overlap: bool = True  # track frame t+1 while frame t is mapped (against the map before t)
     shed_lifting: bool = True  # threaded: lift the newest of the frames waiting, skip the older
+    shed_max_run: int = 1  # at most this many frames in a row go unlifted (0 = no bound)
 
 
 @dataclass(frozen=True)

@@ -211,8 +211,8 @@ def test_threaded_runner_sheds_load_of_a_slow_stage_that_may():
     class SlowLift:
         name = "lifting"
 
-        def __init__(self):
-            self.sheds, self.done, self.skipped = True, [], []
+        def __init__(self, max_skips=0):
+            self.sheds, self.max_skips, self.done, self.skipped = True, max_skips, [], []
 
         def process(self, f):
             time.sleep(0.02)
@@ -237,8 +237,8 @@ def test_threaded_runner_sheds_load_of_a_slow_stage_that_may():
         for i in range(n):
             yield Frame(i, i, float(i), f"f{i}", np.zeros((1, 1, 3), np.uint8), np.zeros((1, 1), np.float32), None)
 
-    for sequential in (False, True):
-        lift, out = SlowLift(), Collect()
+    for sequential, max_skips in ((False, 0), (False, 1), (True, 0)):
+        lift, out = SlowLift(max_skips), Collect()
         runner = Runner(frames(), [lift, out], sequential=sequential, queue_size=4)
         runner.run()
         assert out.seen == list(range(30)) and runner.done == 30
@@ -247,6 +247,10 @@ def test_threaded_runner_sheds_load_of_a_slow_stage_that_may():
             assert lift.skipped == []
         else:  # the source outruns a 20 ms stage: frames wait, and all but the newest are skipped
             assert len(lift.skipped) > 5, lift.skipped
+        if max_skips == 1:  # ... but never two in a row
+            assert not set(lift.skipped) & {i + 1 for i in lift.skipped}, lift.skipped
+        elif not sequential:  # unbounded, runs of skips happen
+            assert set(lift.skipped) & {i + 1 for i in lift.skipped}, lift.skipped
 
 
 def test_slow_lifting_is_shed_in_a_threaded_run(scene, tmp_path):

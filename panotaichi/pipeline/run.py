@@ -165,7 +165,7 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
     # Sequential runs map frame t before tracking t+1 anyway; threaded ones wait only without overlap.
     clock = MapClock(stop) if not (cfg.pipeline.overlap or cfg.pipeline.sequential) else None
     stages = [TrackingStage(core, clock), MappingStage(core, clock),
-              LiftingStage(lifter, cfg.pipeline.shed_lifting), record]
+              LiftingStage(lifter, cfg.pipeline.shed_lifting, cfg.pipeline.shed_max_run), record]
     skipped0 = ck["skipped"] if ck else 0
     scene = None
 

@@ -8,7 +8,7 @@ barrier behave identically; only the scheduling differs.
 
 Load shedding: a stage with `sheds = True` and a `skip(frame)` method, in threaded mode, skips
 the frames that newer ones wait behind and processes the newest (the last frame always gets
-processed). The lifting stage does this: on the CPU every stage shares the same cores, so the
+processed), skipping at most `max_skips` frames in a row when the stage sets it (0: no bound). The lifting stage does this: on the CPU every stage shares the same cores, so the
 pipeline only outruns `--sequential` by doing less of the slowest, least urgent work.
 
 Barrier: after an item for which `barrier(item)` is true, the source emits nothing more until
@@ -172,12 +172,14 @@ class Runner:
     def _stage_loop(self, i: int, inq: queue.Queue, outq: queue.Queue | None) -> None:
         stage = self.stages[i]
         sheds = getattr(stage, "sheds", False)
+        max_skips = getattr(stage, "max_skips", 0)
         frame = None
         try:
             while True:
                 frame = self._get(inq)
                 end = frame is _END
-                while sheds and not end:  # newer frames wait: this one is passed on skipped
+                skips = 0
+                while sheds and not end and not 0 < max_skips <= skips:  # newer frames wait
                     try:
                         newer = inq.get_nowait()
                     except queue.Empty:
@@ -187,7 +189,7 @@ class Runner:
                     elif not self._hand_on(outq, stage.skip(frame)):
                         return
                     else:
-                        frame = newer
+                        frame, skips = newer, skips + 1
                 if frame is not _END:
                     frame = self._call(stage, frame)
                     if not self._hand_on(outq, frame):

@@ -105,14 +105,16 @@ class LiftingStage:
 
     lifter None: the run is geometry only and this stage passes frames through. sheds: in a
     threaded run, frames that newer ones wait behind are skipped (see runner.py), so the
-    semantic layer falls behind the geometry instead of holding the pipeline back.
+    semantic layer falls behind the geometry instead of holding the pipeline back; at most
+    `max_skips` in a row (0: no bound), so that every part of the sequence still gets lifted.
     """
 
     name = "lifting"
 
-    def __init__(self, lifter, sheds: bool = False):
+    def __init__(self, lifter, sheds: bool = False, max_skips: int = 0):
         self.lifter = lifter
         self.sheds = sheds and lifter is not None
+        self.max_skips = max_skips
 
     def skip(self, frame: Frame) -> Frame:
         _events(frame).append(("debug", f"frame {frame.index}: lifting skipped (newer frames waited)"))
