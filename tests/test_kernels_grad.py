@@ -116,19 +116,24 @@ def test_layer_grads_equal_both(pixel_threads, layers):
     assert all(only[i].grad is None or float(only[i].grad.abs().max()) == 0 for i in other)
 
 
+@pytest.mark.parametrize("layers", ["color", "both", "semantic"])
 @pytest.mark.parametrize("pixel_threads", PATHS)
-def test_means_only_gradient_path(pixel_threads):
+def test_means_only_gradient_path(pixel_threads, layers):
     # Tracking differentiates through means_cam only: the kernels compile the appearance
-    # gradients out; the means gradient must not change.
+    # gradients (and their atomic adds) out; the means gradient must still be the twin's.
     tensors, K = make_scene(300, seed=17)
-    full = grads(render, tensors, K, 30, 20, pixel_threads=pixel_threads, layers="color")
-    means = tensors[0].clone().requires_grad_(True)
-    out = render(means, *tensors[1:], K, 30, 20, pixel_threads=pixel_threads, layers="color")
-    g = torch.Generator().manual_seed(0)
-    loss = sum((torch.randn(o.shape, generator=g, dtype=torch.float64).to(o.dtype) * o).sum()
-               for o in out if o is not None)
-    loss.backward()
-    assert torch.allclose(means.grad, full[0], rtol=1e-5, atol=1e-6)
+
+    def means_grad(fn, **kw):
+        means = tensors[0].clone().requires_grad_(True)
+        out = fn(means, *tensors[1:], K, 30, 20, layers=layers, **kw)
+        g = torch.Generator().manual_seed(0)
+        loss = sum((torch.randn(o.shape, generator=g, dtype=torch.float64).to(o.dtype) * o).sum()
+                   for o in out if o is not None)
+        loss.backward()
+        return means.grad
+
+    got, ref = means_grad(render, pixel_threads=pixel_threads), means_grad(render_dense)
+    assert float(ref.norm()) > 0 and float((got - ref).norm() / ref.norm()) < 1e-3
 
 
 @pytest.mark.parametrize("width,height,rows", [(37, 27, 1), (160, 96, 2), (272, 256, 8)])

@@ -200,6 +200,13 @@ def raster_kernels(cfg: KernelConfig):
                                     st[0] = tn
                         state[(l * height + py) * width + px] = st
 
+    def live_grads(l):
+        """The g_out components layer slot l can make nonzero: du, dv, dr2d always; dz where the
+        layer renders depth; do and the values with appearance gradients. A float atomic add is
+        a compare-and-swap loop on the CPU, so the others (zero) are not added."""
+        comps = [0, 1, 3] + ([2] if l == 0 and has_depth else [])
+        return comps + ([4, 5, 6, 7] if appearance else [])
+
     @ti.func
     def pair_grad(bs, gd, e, oe, a, dx, dy, acc, depth: ti.template()):
         """One pair's backward: updates the pixel state bs (T, suffix) and the Gaussian's
@@ -304,8 +311,9 @@ def raster_kernels(cfg: KernelConfig):
                             fy0, fy1 = _row_span(0, height, v, gd[4])  # all its rows in the image
                             if (rc[2] - rc[0]) * (rc[3] - rc[1]) == 1 and y0 <= fy0 and fy1 < y1:
                                 g_out[l, g] = acc  # no other tile or band has it: a plain store
-                            else:
-                                g_out[l, g] += acc  # one atomic add per Gaussian and band
+                            else:  # one atomic add per Gaussian, band and gradient it can have
+                                for c in ti.static(live_grads(l)):
+                                    g_out[l, g][c] += acc[c]
         else:
             ti.loop_config(block_dim=block)
             for idx in range((tile_start.shape[0] - 1) * block):
