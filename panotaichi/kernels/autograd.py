@@ -39,9 +39,11 @@ def project_and_bin(cfg: KernelConfig, means, radius, opacity, vals, k4, width, 
     # Every record is written by the kernel: empty, not zeros (zeroing cost 2 ms at 76.8k).
     gdata = torch.empty(n_layers, n, GDATA, dtype=dt, device=dev)
     rect = torch.empty(n, 4, dtype=torch.int32, device=dev)
+    n_tiles = torch.empty(n, dtype=torch.int32, device=dev)
     if n:
-        project_kernels(cfg)[0](means, radius, opacity, vals, *k4, width, height, gdata, rect)
-    tile_start, pairs = bin_pairs(cfg, rect, means[:, 2], tiles_x * tiles_y, tiles_x)
+        project_kernels(cfg)[0](means, radius, opacity, vals, *k4, width, height, gdata, rect,
+                                n_tiles)
+    tile_start, pairs = bin_pairs(cfg, rect, n_tiles, means[:, 2], tiles_x * tiles_y, tiles_x)
     if tile_start.numel() > 1 and int((tile_start[1:] - tile_start[:-1]).max()) >= NOT_STOPPED:
         raise ValueError(f"more than {int(NOT_STOPPED)} Gaussians in one tile")  # "last" is a float
     return gdata, rect, tile_start, pairs

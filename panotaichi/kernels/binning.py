@@ -30,16 +30,23 @@ def binning_kernels():
     larr1 = ti.types.ndarray(dtype=ti.i64, ndim=1)
 
     @ti.kernel
-    def chunk_count(rect: ivec4,  # (M,) tile rectangles tx0, ty0, tx1, ty1 in depth order
+    def chunk_count(ids: larr1,  # (M,) the visible Gaussians, by index
+                    perm: larr1,  # (M,) their front-to-back order: ids[perm[j]] is j-th nearest
+                    rect: ivec4,  # (N,) tile rectangles tx0, ty0, tx1, ty1
                     tiles_x: ti.i32,
                     n_chunks: ti.i32,
+                    order: iarr1,  # out (M,) ids[perm]: Gaussian ids front to back
+                    rect_o: ivec4,  # out (M,) rect[order], for the scatter to read in order
                     counts: iarr1):  # out (C*T,) zeroed: pairs per chunk and tile, chunk-major
-        m = rect.shape[0]
+        m = ids.shape[0]
         n_tiles = counts.shape[0] // n_chunks
         ti.loop_config(block_dim=1)  # one chunk per CPU task
         for c in range(n_chunks):
             for j in range(c * m // n_chunks, (c + 1) * m // n_chunks):
-                rc = rect[j]
+                g = ti.cast(ids[perm[j]], ti.i32)
+                rc = rect[g]
+                order[j] = g
+                rect_o[j] = rc
                 for ty in range(rc[1], rc[3]):
                     for tx in range(rc[0], rc[2]):
                         t = c * n_tiles + ty * tiles_x + tx
@@ -86,8 +93,9 @@ def binning_kernels():
     return chunk_count, chunk_scatter, emit_keys
 
 
-def depth_order(z: torch.Tensor, n_tiles: torch.Tensor) -> torch.Tensor:
-    """(M,) int32 ids of the Gaussians that touch a tile, front to back, ties by index.
+def depth_ranks(z: torch.Tensor, n_tiles: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The Gaussians that touch a tile and their order front to back (ties by index):
+    ids (M,) int64 and perm (M,) int64, so that ids[perm] runs front to back.
 
     z (N,) depths; n_tiles (N,) tiles each Gaussian touches (0 where culled).
     """
@@ -96,21 +104,21 @@ def depth_order(z: torch.Tensor, n_tiles: torch.Tensor) -> torch.Tensor:
     # behind or beside the camera (a third of 300k visible, sort 9 -> 3 ms). Visible Gaussians
     # have z > NEAR > 0, whose bit patterns sort like the values.
     ids = (n_tiles > 0).nonzero()[:, 0]
-    perm = torch.sort(z[ids].view(itype), stable=True).indices
-    return ids[perm].to(torch.int32)
+    return ids, torch.sort(z[ids].view(itype), stable=True).indices
 
 
-def bin_pairs(cfg: KernelConfig, rect: torch.Tensor, z: torch.Tensor, n_tiles_total: int,
-              tiles_x: int) -> tuple[torch.Tensor, torch.Tensor]:
+def bin_pairs(cfg: KernelConfig, rect: torch.Tensor, n_tiles: torch.Tensor, z: torch.Tensor,
+              n_tiles_total: int, tiles_x: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Sort the Gaussian-tile pairs; returns tile_start (T+1,) int32 and pairs (P,) int32.
 
-    rect (N,4) int32 tile rectangles; z (N,) depths; n_tiles_total = T. Owner thread only.
+    rect (N,4) int32 tile rectangles; n_tiles (N,) int32 tiles in each; z (N,) depths;
+    n_tiles_total = T. Owner thread only.
     """
     chunk_count, chunk_scatter, emit_keys = binning_kernels()
     dev = z.device
-    n_tiles = (rect[:, 2] - rect[:, 0]) * (rect[:, 3] - rect[:, 1])
-    order = depth_order(z, n_tiles)
+    ids, perm = depth_ranks(z, n_tiles)
     if cfg.gpu:
+        order = ids[perm].to(torch.int32)
         counts = n_tiles[order.long()]
         ends = torch.cumsum(counts, 0)
         n_pairs = int(ends[-1]) if ends.numel() else 0
@@ -123,13 +131,16 @@ def bin_pairs(cfg: KernelConfig, rect: torch.Tensor, z: torch.Tensor, n_tiles_to
         bounds = torch.arange(n_tiles_total + 1, device=dev, dtype=torch.int64) * order.shape[0]
         tile_start = torch.searchsorted(keys, bounds).to(torch.int32)
         return tile_start, pairs[perm]
-    n_chunks = max(1, min(BIN_CHUNKS, order.shape[0]))
-    # Gathered once in depth order, so both passes read the rectangles sequentially (reading
-    # rect[order[j]] in each pass was a cache miss per Gaussian: 6 ms of count at 640x480).
-    rect_o = rect[order.long()]
+    m = ids.shape[0]
+    n_chunks = max(1, min(BIN_CHUNKS, m))
+    # The count pass gathers the ids and rectangles into depth order as it reads them, so the
+    # scatter reads them sequentially (reading rect[order[j]] in both passes was a cache miss
+    # per Gaussian: 6 ms of count at 640x480); torch's gathers did the same in 7 ms there.
+    order = torch.empty(m, dtype=torch.int32, device=dev)
+    rect_o = torch.empty(m, 4, dtype=torch.int32, device=dev)
     counts = torch.zeros(n_chunks * n_tiles_total, dtype=torch.int32, device=dev)
-    if order.numel():
-        chunk_count(rect_o, tiles_x, n_chunks, counts)
+    if m:
+        chunk_count(ids, perm, rect, tiles_x, n_chunks, order, rect_o, counts)
     flat = counts.view(n_chunks, n_tiles_total).T.reshape(-1)  # tile-major: the pairs' order
     ends = torch.cumsum(flat, 0, dtype=torch.int32)
     cursor = (ends - flat).view(n_tiles_total, n_chunks).T.contiguous()  # (C,T) chunk-major

@@ -31,6 +31,7 @@ def project_kernels(cfg: KernelConfig):
     gvec = ti.types.ndarray(dtype=ti.types.vector(GDATA, real), ndim=2)
     ovec = ti.types.ndarray(dtype=ti.types.vector(GOUT, real), ndim=2)
     ivec4 = ti.types.ndarray(dtype=ti.types.vector(4, ti.i32), ndim=1)
+    iarr1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
     n_layers = int(cfg.color) + int(cfg.semantic)
     tile = cfg.tile
 
@@ -41,7 +42,8 @@ def project_kernels(cfg: KernelConfig):
                 vals: v3arr2,  # (L,N,3) rgb / sem per layer
                 fx: real, fy: real, cx: real, cy: real, width: ti.i32, height: ti.i32,
                 gdata: gvec,  # out (L,N) records u, v, z, r2d, cull, o, c0, c1, c2
-                rect: ivec4):  # out (N,4) tile rectangle tx0, ty0, tx1, ty1 (exclusive ends)
+                rect: ivec4,  # out (N,4) tile rectangle tx0, ty0, tx1, ty1 (exclusive ends)
+                n_tiles: iarr1):  # out (N,) tiles in the rectangle (0: culled)
         f = 0.5 * (fx + fy)
         for i in range(means.shape[0]):
             m = means[i]
@@ -73,6 +75,7 @@ def project_kernels(cfg: KernelConfig):
                     tx0, tx1 = c0 // tile, c1 // tile + 1
                     ty0, ty1 = r0 // tile, r1 // tile + 1
             rect[i] = ti.Vector([tx0, ty0, tx1, ty1])
+            n_tiles[i] = (tx1 - tx0) * (ty1 - ty0)
 
     @ti.kernel
     def backward(means: v3arr1,  # (N,3)
