@@ -136,10 +136,10 @@ def test_means_only_gradient_path(pixel_threads, layers):
     assert float(ref.norm()) > 0 and float((got - ref).norm() / ref.norm()) < 1e-3
 
 
-@pytest.mark.parametrize("width,height,rows", [(37, 27, 1), (160, 96, 2), (272, 256, 8)])
+@pytest.mark.parametrize("width,height,rows", [(30, 20, 1), (64, 32, 2), (150, 90, 8), (200, 130, 16)])
 def test_cpu_row_bands_forward_and_grads_match_twin(width, height, rows):
-    """The CPU path splits tiles into row bands until Taichi's pool has enough tasks: one-row
-    bands on small images, wider ones on larger (whole tiles from 512 tiles on). All must agree
+    """The CPU path splits tiles into row bands until there are MIN_CPU_TASKS tasks: one-row
+    bands on tiny images, wider ones on larger, whole tiles from 64 tiles on. All must agree
     with the twin, forward and backward (Gaussians crossing band edges included)."""
     n_tiles = -(-width // 16) * -(-height // 16)
     assert band_rows(KernelConfig(), n_tiles) == rows  # the case exercises the band size it names

@@ -21,7 +21,7 @@ from panotaichi.kernels.binning import bin_pairs
 from panotaichi.kernels.config import (BSTATE, FSTATE, GDATA, GOUT, LAYERS, NEAR, NOT_STOPPED,
                                        TILE, KernelConfig)
 from panotaichi.kernels.project import project_kernels
-from panotaichi.kernels.rasterize import band_rows, raster_kernels
+from panotaichi.kernels.rasterize import cpu_schedule, raster_kernels
 from panotaichi.types import RenderOutput
 
 _DTYPES = {torch.float32: "f32", torch.float64: "f64"}
@@ -43,7 +43,8 @@ def project_and_bin(cfg: KernelConfig, means, radius, opacity, vals, k4, width, 
     if n:
         project_kernels(cfg)[0](means, radius, opacity, vals, *k4, width, height, gdata, rect,
                                 n_tiles)
-    tile_start, pairs = bin_pairs(cfg, rect, n_tiles, means[:, 2], tiles_x * tiles_y, tiles_x)
+    tile_start, pairs = bin_pairs(cfg, rect, n_tiles, means[:, 2], tiles_x * tiles_y, tiles_x,
+                                  backend.info().threads)
     if tile_start.numel() > 1 and int((tile_start[1:] - tile_start[:-1]).max()) >= NOT_STOPPED:
         raise ValueError(f"more than {int(NOT_STOPPED)} Gaussians in one tile")  # "last" is a float
     return gdata, rect, tile_start, pairs
@@ -60,7 +61,8 @@ def _forward_job(cfg: KernelConfig, means, radius, opacity, vals, k4, width, hei
     state = torch.empty(radius.shape[0], height, width, FSTATE, dtype=means.dtype,
                         device=means.device)
     raster_kernels(cfg)[0](tile_start, sorted_gdata, width, height, -(-width // cfg.tile),
-                           band_rows(cfg, tile_start.shape[0] - 1), state.view(-1, FSTATE))
+                           *cpu_schedule(cfg, tile_start.shape[0] - 1, backend.info().threads),
+                           state.view(-1, FSTATE))
     return state, (sorted_gdata, rect, tile_start, pairs)
 
 
@@ -77,7 +79,8 @@ def _backward_job(cfg: KernelConfig, means, radius, k4, width, height, saved, st
     g_out = torch.zeros(radius.shape[0], means.shape[0], GOUT, dtype=means.dtype,
                         device=means.device)
     raster_kernels(cfg)[1](tile_start, pairs, sorted_gdata, width, height, -(-width // cfg.tile),
-                           band_rows(cfg, tile_start.shape[0] - 1), state.view(-1, FSTATE),
+                           *cpu_schedule(cfg, tile_start.shape[0] - 1, backend.info().threads),
+                           state.view(-1, FSTATE),
                            g_vals, g_alpha, g_depth, rect, bstate, g_out)
     g_means = torch.zeros_like(means)
     g_radius = torch.zeros_like(radius)

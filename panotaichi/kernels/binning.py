@@ -20,6 +20,7 @@ import taichi as ti
 import torch
 
 from panotaichi.kernels.config import BIN_CHUNKS, KernelConfig
+from panotaichi.kernels.tasks import spread, task_of
 
 
 @functools.lru_cache(maxsize=1)
@@ -35,14 +36,15 @@ def binning_kernels():
                     rect: ivec4,  # (N,) tile rectangles tx0, ty0, tx1, ty1
                     tiles_x: ti.i32,
                     n_chunks: ti.i32,
+                    iterations: ti.i32, chunk: ti.i32, threads: ti.i32,  # tasks.spread
                     order: iarr1,  # out (M,) ids[perm]: Gaussian ids front to back
                     rect_o: ivec4,  # out (M,) rect[order], for the scatter to read in order
                     counts: iarr1):  # out (C*T,) zeroed: pairs per chunk and tile, chunk-major
         m = ids.shape[0]
         n_tiles = counts.shape[0] // n_chunks
-        ti.loop_config(block_dim=1)  # one chunk per CPU task
-        for c in range(n_chunks):
-            for j in range(c * m // n_chunks, (c + 1) * m // n_chunks):
+        for it in range(iterations):  # one chunk per CPU task, interleaved (tasks.py)
+            c = task_of(it, chunk, threads)
+            for j in range(c * m // n_chunks, (c + 1) * m // n_chunks if c < n_chunks else 0):
                 g = ti.cast(ids[perm[j]], ti.i32)
                 rc = rect[g]
                 order[j] = g
@@ -57,13 +59,14 @@ def binning_kernels():
                       rect: ivec4,  # (M,) in depth order
                       tiles_x: ti.i32,
                       n_chunks: ti.i32,
+                      iterations: ti.i32, chunk: ti.i32, threads: ti.i32,  # tasks.spread
                       cursor: iarr1,  # in/out (C*T,): next slot of each chunk in each tile
                       pairs: iarr1):  # out (P,) Gaussian ids sorted by (tile, depth)
         m = order.shape[0]
         n_tiles = cursor.shape[0] // n_chunks
-        ti.loop_config(block_dim=1)  # one chunk per CPU task
-        for c in range(n_chunks):
-            for j in range(c * m // n_chunks, (c + 1) * m // n_chunks):
+        for it in range(iterations):  # one chunk per CPU task, interleaved (tasks.py)
+            c = task_of(it, chunk, threads)
+            for j in range(c * m // n_chunks, (c + 1) * m // n_chunks if c < n_chunks else 0):
                 g = order[j]
                 rc = rect[j]
                 for ty in range(rc[1], rc[3]):
@@ -108,11 +111,11 @@ def depth_ranks(z: torch.Tensor, n_tiles: torch.Tensor) -> tuple[torch.Tensor, t
 
 
 def bin_pairs(cfg: KernelConfig, rect: torch.Tensor, n_tiles: torch.Tensor, z: torch.Tensor,
-              n_tiles_total: int, tiles_x: int) -> tuple[torch.Tensor, torch.Tensor]:
+              n_tiles_total: int, tiles_x: int, threads: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Sort the Gaussian-tile pairs; returns tile_start (T+1,) int32 and pairs (P,) int32.
 
     rect (N,4) int32 tile rectangles; n_tiles (N,) int32 tiles in each; z (N,) depths;
-    n_tiles_total = T. Owner thread only.
+    n_tiles_total = T; threads: Taichi's CPU threads. Owner thread only.
     """
     chunk_count, chunk_scatter, emit_keys = binning_kernels()
     dev = z.device
@@ -133,6 +136,7 @@ def bin_pairs(cfg: KernelConfig, rect: torch.Tensor, n_tiles: torch.Tensor, z: t
         return tile_start, pairs[perm]
     m = ids.shape[0]
     n_chunks = max(1, min(BIN_CHUNKS, m))
+    sched = (*spread(n_chunks, threads), threads)
     # The count pass gathers the ids and rectangles into depth order as it reads them, so the
     # scatter reads them sequentially (reading rect[order[j]] in both passes was a cache miss
     # per Gaussian: 6 ms of count at 640x480); torch's gathers did the same in 7 ms there.
@@ -140,7 +144,7 @@ def bin_pairs(cfg: KernelConfig, rect: torch.Tensor, n_tiles: torch.Tensor, z: t
     rect_o = torch.empty(m, 4, dtype=torch.int32, device=dev)
     counts = torch.zeros(n_chunks * n_tiles_total, dtype=torch.int32, device=dev)
     if m:
-        chunk_count(ids, perm, rect, tiles_x, n_chunks, order, rect_o, counts)
+        chunk_count(ids, perm, rect, tiles_x, n_chunks, *sched, order, rect_o, counts)
     flat = counts.view(n_chunks, n_tiles_total).T.reshape(-1)  # tile-major: the pairs' order
     ends = torch.cumsum(flat, 0, dtype=torch.int32)
     cursor = (ends - flat).view(n_tiles_total, n_chunks).T.contiguous()  # (C,T) chunk-major
@@ -149,5 +153,5 @@ def bin_pairs(cfg: KernelConfig, rect: torch.Tensor, n_tiles: torch.Tensor, z: t
     tile_start[-1] = int(ends[-1])
     pairs = torch.empty(int(ends[-1]), dtype=torch.int32, device=dev)
     if pairs.numel():
-        chunk_scatter(order, rect_o, tiles_x, n_chunks, cursor.view(-1), pairs)
+        chunk_scatter(order, rect_o, tiles_x, n_chunks, *sched, cursor.view(-1), pairs)
     return tile_start, pairs

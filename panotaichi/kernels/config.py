@@ -37,13 +37,14 @@ NOT_STOPPED = float(2**24)
 BIN_CHUNKS = 32
 
 TILE = 16  # tile side in pixels: 256 threads per GPU block, a 1 KiB float plane per CPU tile
-# The CPU kernels run one task per layer and row band of a tile, with the tiles cut into as
-# many bands as it takes to reach MIN_CPU_TASKS tasks: Taichi's CPU thread pool kept a loop of a
-# few hundred tasks on one of the two cores (measured with equal tasks: 300 ran on one thread,
-# 600 mostly, 1000+ on both), and a 320x240 image has only 300 tiles. Bands are not free (each
-# walks its tile's whole list and sets up its own box per Gaussian), so larger images get none;
-# 320x240 fwd+bwd in one process: 1024 -> 114 ms, 2048 -> 138 ms, 4096 -> 159 ms, per tile 164.
-MIN_CPU_TASKS = 1024
+# The CPU kernels run one task per layer and row band of a tile, and cut tiles into row bands
+# only where an image has fewer tasks than MIN_CPU_TASKS, so that each thread's share of the
+# interleaved loop (tasks.py) still holds enough tasks to even out. Bands are not free: each
+# walks its tile's whole list and sets up its own box per Gaussian, and a Gaussian split over
+# bands needs atomic adds. They used to be how a 320x240 image got past Taichi's 512-iteration
+# chunks (1024 tasks); with the interleaved loop, fwd+bwd in one process, 2 bands vs none:
+# 74-83 vs 64-72 ms, the tracking variant 49-60 vs 37-39 ms.
+MIN_CPU_TASKS = 128
 LAYERS = ("both", "color", "semantic")  # values of render(..., layers=)
 
 

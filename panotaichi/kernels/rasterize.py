@@ -29,6 +29,7 @@ import taichi as ti
 from panotaichi.kernels.config import (ALPHA_MAX, ALPHA_MIN, BSTATE, FSTATE, GDATA, GOUT,
                                        MIN_CPU_TASKS, NOT_STOPPED, RECUR_MIN_R, T_MIN, KernelConfig)
 from panotaichi.kernels.project import real_type
+from panotaichi.kernels.tasks import spread, task_of
 
 
 @ti.func
@@ -78,6 +79,13 @@ def band_rows(cfg: KernelConfig, n_tiles: int) -> int:
     n_layers = int(cfg.color) + int(cfg.semantic)
     bands = min(cfg.tile, -(-MIN_CPU_TASKS // max(1, n_layers * n_tiles)))
     return -(-cfg.tile // bands)
+
+
+def cpu_schedule(cfg: KernelConfig, n_tiles: int, threads: int) -> tuple[int, int, int, int]:
+    """(rows, iterations, chunk, threads): the kernels' row bands and their interleaved loop."""
+    rows = band_rows(cfg, n_tiles)
+    n_tasks = (int(cfg.color) + int(cfg.semantic)) * n_tiles * -(-cfg.tile // rows)
+    return (rows, *spread(n_tasks, threads), threads)
 
 
 @functools.lru_cache(maxsize=None)
@@ -139,44 +147,47 @@ def raster_kernels(cfg: KernelConfig):
                 gdata: gvec,  # (L,P) records from project in pair order: by (tile, depth)
                 width: ti.i32, height: ti.i32, tiles_x: ti.i32,
                 rows: ti.i32,  # rows per CPU task (band_rows)
+                iterations: ti.i32, chunk: ti.i32, threads: ti.i32,  # tasks.spread
                 state: fvec):  # out (L*H*W,) flat
         if ti.static(not gpu):
-            ti.loop_config(block_dim=1)  # one task per layer and band: heavy and uneven
-            for task in range((tile_start.shape[0] - 1) * n_layers * ((tile + rows - 1) // rows)):
-                lay, t, x0, x1, y0, y1 = band_of(task, rows, tiles_x, width, height)
-                start, end = tile_start[t], tile_start[t + 1]
-                for py, px in ti.ndrange((y0, y1), (x0, x1)):
-                    state[(lay * height + py) * width + px] = fresh_state()
-                # The band is finished once all its pixels have stopped (opaque maps).
-                n_open = (x1 - x0) * (y1 - y0)
-                k = start
-                while k < end and n_open > 0:
-                    kl = ti.cast(k - start, real)
-                    gd = gdata[lay, k]
-                    if touches_rows(gd, y0, y1):
-                        u, v, o = gd[0], gd[1], gd[5]
-                        add = contrib(gd)
-                        inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey, qy, m = _box(
-                            x0, x1, y0, y1, u, v, gd[4], gd[3])
-                        for py in range(ry0, ry1 + 1):
-                            ex, qx = ex0, qx0
-                            row = (lay * height + py) * width
-                            for px in range(rx0, rx1 + 1):
-                                e, ex, qx = _step(recur, ex, qx, ey, m, px - u, py - v, inv)
-                                a = ti.min(ALPHA_MAX, o * e)
-                                if a >= ALPHA_MIN:
-                                    st = state[row + px]
-                                    if kl < st[6]:
-                                        tn = st[0] * (1.0 - a)
-                                        if tn < T_MIN:
-                                            st[6] = kl
-                                            n_open -= 1
-                                        else:
-                                            st += (a * st[0]) * add
-                                            st[0] = tn
-                                        state[row + px] = st
-                            ey, qy = ey * qy, qy * m
-                    k += 1
+            n_tasks = (tile_start.shape[0] - 1) * n_layers * ((tile + rows - 1) // rows)
+            for it in range(iterations):  # tasks interleaved over the threads (tasks.py)
+                task = task_of(it, chunk, threads)
+                if task < n_tasks:
+                    lay, t, x0, x1, y0, y1 = band_of(task, rows, tiles_x, width, height)
+                    start, end = tile_start[t], tile_start[t + 1]
+                    for py, px in ti.ndrange((y0, y1), (x0, x1)):
+                        state[(lay * height + py) * width + px] = fresh_state()
+                    # The band is finished once all its pixels have stopped (opaque maps).
+                    n_open = (x1 - x0) * (y1 - y0)
+                    k = start
+                    while k < end and n_open > 0:
+                        kl = ti.cast(k - start, real)
+                        gd = gdata[lay, k]
+                        if touches_rows(gd, y0, y1):
+                            u, v, o = gd[0], gd[1], gd[5]
+                            add = contrib(gd)
+                            inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey, qy, m = _box(
+                                x0, x1, y0, y1, u, v, gd[4], gd[3])
+                            for py in range(ry0, ry1 + 1):
+                                ex, qx = ex0, qx0
+                                row = (lay * height + py) * width
+                                for px in range(rx0, rx1 + 1):
+                                    e, ex, qx = _step(recur, ex, qx, ey, m, px - u, py - v, inv)
+                                    a = ti.min(ALPHA_MAX, o * e)
+                                    if a >= ALPHA_MIN:
+                                        st = state[row + px]
+                                        if kl < st[6]:
+                                            tn = st[0] * (1.0 - a)
+                                            if tn < T_MIN:
+                                                st[6] = kl
+                                                n_open -= 1
+                                            else:
+                                                st += (a * st[0]) * add
+                                                st[0] = tn
+                                            state[row + px] = st
+                                ey, qy = ey * qy, qy * m
+                        k += 1
         else:
             ti.loop_config(block_dim=block)
             for idx in range((tile_start.shape[0] - 1) * block):
@@ -264,6 +275,7 @@ def raster_kernels(cfg: KernelConfig):
                  gdata: gvec,  # (L,P) records in pair order, as forward
                  width: ti.i32, height: ti.i32, tiles_x: ti.i32,
                  rows: ti.i32,  # rows per CPU task (band_rows)
+                 iterations: ti.i32, chunk: ti.i32, threads: ti.i32,  # tasks.spread
                  state: fvec,  # (L*H*W,) flat, from forward
                  g_vals: v3arr3,  # (L,H,W,3) dL/d rendered values
                  g_alpha: arr3,  # (L,H,W) dL/d alpha
@@ -272,48 +284,50 @@ def raster_kernels(cfg: KernelConfig):
                  bstate: bvec,  # scratch (L*H*W,) flat (CPU path)
                  g_out: ovec):  # out (L,N) zeroed
         if ti.static(not gpu):
-            ti.loop_config(block_dim=1)  # one task per layer and band: heavy and uneven
-            for task in range((tile_start.shape[0] - 1) * n_layers * ((tile + rows - 1) // rows)):
-                lay, t, x0, x1, y0, y1 = band_of(task, rows, tiles_x, width, height)
-                start, end = tile_start[t], tile_start[t + 1]
-                n_live = 0  # pairs in front of the deepest stop: later ones touch no pixel
-                for py, px in ti.ndrange((y0, y1), (x0, x1)):
-                    bs = pixel_bstate(state, g_vals, g_alpha, g_depth, lay, py, px, height, width)
-                    bstate[(lay * height + py) * width + px] = bs
-                    n_live = ti.max(n_live, ti.min(ti.cast(bs[7], ti.i32), end - start))
-                for kk in range(n_live):
-                    k = start + n_live - 1 - kk  # back to front
-                    kl = ti.cast(k - start, real)
-                    gd = gdata[lay, k]
-                    for l in ti.static(range(n_layers)):  # static: depth is compiled per layer
-                        if l == lay and touches_rows(gd, y0, y1):
-                            g = pairs[k]
-                            u, v, o = gd[0], gd[1], gd[5]
-                            acc = ti.Vector([0.0] * GOUT, dt=real)
-                            inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey, qy, m = _box(
-                                x0, x1, y0, y1, u, v, gd[4], gd[3])
-                            for py in range(ry0, ry1 + 1):
-                                ex, qx = ex0, qx0
-                                row = (l * height + py) * width
-                                for px in range(rx0, rx1 + 1):
-                                    e, ex, qx = _step(recur, ex, qx, ey, m, px - u, py - v, inv)
-                                    a = ti.min(ALPHA_MAX, o * e)
-                                    if a >= ALPHA_MIN:
-                                        bs = bstate[row + px]
-                                        if kl < bs[7]:
-                                            bs, acc = pair_grad(bs, gd, e, o * e, a, px - u,
-                                                                py - v, acc,
-                                                                ti.static(l == 0 and has_depth))
-                                            bstate[row + px] = bs
-                                ey, qy = ey * qy, qy * m
-                            acc = finish(acc, inv, gd[3])
-                            rc = rect[g]
-                            fy0, fy1 = _row_span(0, height, v, gd[4])  # all its rows in the image
-                            if (rc[2] - rc[0]) * (rc[3] - rc[1]) == 1 and y0 <= fy0 and fy1 < y1:
-                                g_out[l, g] = acc  # no other tile or band has it: a plain store
-                            else:  # one atomic add per Gaussian, band and gradient it can have
-                                for c in ti.static(live_grads(l)):
-                                    g_out[l, g][c] += acc[c]
+            n_tasks = (tile_start.shape[0] - 1) * n_layers * ((tile + rows - 1) // rows)
+            for it in range(iterations):  # tasks interleaved over the threads (tasks.py)
+                task = task_of(it, chunk, threads)
+                if task < n_tasks:
+                    lay, t, x0, x1, y0, y1 = band_of(task, rows, tiles_x, width, height)
+                    start, end = tile_start[t], tile_start[t + 1]
+                    n_live = 0  # pairs in front of the deepest stop: later ones touch no pixel
+                    for py, px in ti.ndrange((y0, y1), (x0, x1)):
+                        bs = pixel_bstate(state, g_vals, g_alpha, g_depth, lay, py, px, height, width)
+                        bstate[(lay * height + py) * width + px] = bs
+                        n_live = ti.max(n_live, ti.min(ti.cast(bs[7], ti.i32), end - start))
+                    for kk in range(n_live):
+                        k = start + n_live - 1 - kk  # back to front
+                        kl = ti.cast(k - start, real)
+                        gd = gdata[lay, k]
+                        for l in ti.static(range(n_layers)):  # static: depth is compiled per layer
+                            if l == lay and touches_rows(gd, y0, y1):
+                                g = pairs[k]
+                                u, v, o = gd[0], gd[1], gd[5]
+                                acc = ti.Vector([0.0] * GOUT, dt=real)
+                                inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey, qy, m = _box(
+                                    x0, x1, y0, y1, u, v, gd[4], gd[3])
+                                for py in range(ry0, ry1 + 1):
+                                    ex, qx = ex0, qx0
+                                    row = (l * height + py) * width
+                                    for px in range(rx0, rx1 + 1):
+                                        e, ex, qx = _step(recur, ex, qx, ey, m, px - u, py - v, inv)
+                                        a = ti.min(ALPHA_MAX, o * e)
+                                        if a >= ALPHA_MIN:
+                                            bs = bstate[row + px]
+                                            if kl < bs[7]:
+                                                bs, acc = pair_grad(bs, gd, e, o * e, a, px - u,
+                                                                    py - v, acc,
+                                                                    ti.static(l == 0 and has_depth))
+                                                bstate[row + px] = bs
+                                    ey, qy = ey * qy, qy * m
+                                acc = finish(acc, inv, gd[3])
+                                rc = rect[g]
+                                fy0, fy1 = _row_span(0, height, v, gd[4])  # all its rows in the image
+                                if (rc[2] - rc[0]) * (rc[3] - rc[1]) == 1 and y0 <= fy0 and fy1 < y1:
+                                    g_out[l, g] = acc  # no other tile or band has it: a plain store
+                                else:  # one atomic add per Gaussian, band and gradient it can have
+                                    for c in ti.static(live_grads(l)):
+                                        g_out[l, g][c] += acc[c]
         else:
             ti.loop_config(block_dim=block)
             for idx in range((tile_start.shape[0] - 1) * block):
