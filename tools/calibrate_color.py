@@ -22,6 +22,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from panotaichi.config import ReaderConfig  # noqa: E402
+from panotaichi.errors import UserError  # noqa: E402
 from panotaichi.io import open_scene  # noqa: E402
 from panotaichi.io.registration import ColorCamera, register_color  # noqa: E402
 
@@ -68,7 +69,10 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=20000, help="depth pixels per pair")
     ap.add_argument("--rounds", type=int, default=6)
     args = ap.parse_args()
-    scene = open_scene(args.scene, ReaderConfig(register_color=False, prefetch=0))
+    try:
+        scene = open_scene(args.scene, ReaderConfig(register_color=False, prefetch=0))
+    except UserError as e:
+        sys.exit(f"calibrate_color: {e}")
     if not scene.has_poses or len(scene) <= args.gap:
         sys.exit(f"{args.scene}: need poses and more than --gap = {args.gap} frames")
     K, rng = scene.intrinsics, np.random.default_rng(0)

@@ -321,7 +321,7 @@ class SevenScenesSource(Source):
 
     layout = "7scenes"
 
-    def __init__(self, root: Path, register_color: bool = False):
+    def __init__(self, root: Path, register_color: bool = True):
         self.root = root
         self.register = register_color
         colors = _numbered(root, "frame-*.color.jpg") or _numbered(root, "frame-*.color.png")
