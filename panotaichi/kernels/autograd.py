@@ -60,17 +60,17 @@ def _forward_job(cfg: KernelConfig, means, radius, opacity, vals, k4, width, hei
     sorted_gdata = gdata.index_select(1, pairs.long())
     state = torch.empty(radius.shape[0], height, width, FSTATE, dtype=means.dtype,
                         device=means.device)
-    raster_kernels(cfg)[0](tile_start, sorted_gdata, width, height, -(-width // cfg.tile),
-                           *cpu_schedule(cfg, tile_start.shape[0] - 1, backend.info().threads),
+    sched = cpu_schedule(cfg, tile_start.shape[0] - 1, backend.info().threads)
+    raster_kernels(cfg)[0](tile_start, sorted_gdata, width, height, -(-width // cfg.tile), *sched,
                            state.view(-1, FSTATE))
-    return state, (sorted_gdata, rect, tile_start, pairs)
+    return state, (sorted_gdata, rect, tile_start, pairs, sched)
 
 
 def _backward_job(cfg: KernelConfig, means, radius, k4, width, height, saved, state, g_vals,
                   g_depth, g_alpha):
     """Stage 4 then the projection's backward. g_vals (L,H,W,3), g_depth (H,W) or None,
     g_alpha (L,H,W). Returns (g_means (N,3), g_radius (L,N), g_out (L,N,GOUT))."""
-    sorted_gdata, rect, tile_start, pairs = saved
+    sorted_gdata, rect, tile_start, pairs, sched = saved
     # The CPU path keeps per-pixel scratch; the GPU path keeps it in registers.
     scratch = state[..., 0].numel() if not cfg.gpu else 1
     bstate = torch.empty(scratch, BSTATE, dtype=means.dtype, device=means.device)
@@ -79,8 +79,7 @@ def _backward_job(cfg: KernelConfig, means, radius, k4, width, height, saved, st
     g_out = torch.zeros(radius.shape[0], means.shape[0], GOUT, dtype=means.dtype,
                         device=means.device)
     raster_kernels(cfg)[1](tile_start, pairs, sorted_gdata, width, height, -(-width // cfg.tile),
-                           *cpu_schedule(cfg, tile_start.shape[0] - 1, backend.info().threads),
-                           state.view(-1, FSTATE),
+                           *sched, state.view(-1, FSTATE),
                            g_vals, g_alpha, g_depth, rect, bstate, g_out)
     g_means = torch.zeros_like(means)
     g_radius = torch.zeros_like(radius)
