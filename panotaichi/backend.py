@@ -14,6 +14,8 @@ import threading
 from concurrent.futures import Future
 from dataclasses import dataclass
 
+from panotaichi import affinity
+
 ARCHES = ("auto", "cpu", "cuda", "vulkan")
 
 
@@ -22,6 +24,7 @@ class BackendInfo:
     arch: str  # the arch Taichi runs on: "cpu", "cuda" or "vulkan"
     threads: int  # CPU threads Taichi may use
     device: str  # a readable name of the device
+    pinned: bool = False  # Taichi's CPU worker threads are pinned one per core (affinity.py)
 
 
 _lock = threading.Lock()
@@ -63,8 +66,11 @@ def launch(fn, *args, **kwargs):
     return fut.result()
 
 
-def _ti_init(arch: str, threads: int, offline_cache: bool, debug: bool) -> BackendInfo:
+def _ti_init(arch: str, threads: int, offline_cache: bool, debug: bool,
+             pin_workers: bool) -> BackendInfo:
     import taichi as ti
+
+    existing = affinity.thread_ids()
 
     common = dict(
         offline_cache=offline_cache,
@@ -92,7 +98,10 @@ def _ti_init(arch: str, threads: int, offline_cache: bool, debug: bool) -> Backe
     name = {ti.x64: "cpu", ti.arm64: "cpu", ti.cuda: "cuda", ti.vulkan: "vulkan"}.get(got, str(got))
     if arch not in ("auto", name):
         raise RuntimeError(f"Taichi could not start on arch={arch} (got {name})")
+    pinned = name == "cpu" and pin_workers and affinity.pin_workers(affinity.thread_ids() - existing, threads)
     device = f"{os.cpu_count()} CPU threads" if name == "cpu" else name
+    if pinned:
+        device += ", workers pinned one per core"
     if name == "cuda":
         try:
             import torch
@@ -100,11 +109,12 @@ def _ti_init(arch: str, threads: int, offline_cache: bool, debug: bool) -> Backe
             device = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cuda"
         except Exception:
             device = "cuda"
-    return BackendInfo(arch=name, threads=threads, device=device)
+    return BackendInfo(arch=name, threads=threads, device=device, pinned=pinned)
 
 
 def init(arch: str = "auto", threads: int | None = None, offline_cache: bool = True,
-         debug: bool = False, torch_threads: int | None = 1) -> BackendInfo:
+         debug: bool = False, torch_threads: int | None = 1,
+         pin_workers: bool = True) -> BackendInfo:
     """Initialise Taichi on `arch` (one of ARCHES) once per process; later calls return the same.
 
     auto = CUDA when Taichi finds an NVIDIA GPU, else the CPU; Vulkan only when asked for.
@@ -112,6 +122,7 @@ def init(arch: str = "auto", threads: int | None = None, offline_cache: bool = T
     threads: CPU threads for Taichi (default: all cores). torch_threads: intra-op threads for
     torch; 1 by default because torch's own pool fights Taichi's for the same cores (a sort of
     150k keys went from 4 ms to 190 ms with two torch threads beside Taichi on 2 cores).
+    pin_workers: on the CPU, pin Taichi's worker threads one per core (see affinity.py).
     """
     global _info, _owner
     if arch not in ARCHES:
@@ -129,7 +140,7 @@ def init(arch: str = "auto", threads: int | None = None, offline_cache: bool = T
         _owner = threading.Thread(target=_owner_loop, name="taichi-owner", daemon=True)
         _owner.start()
         atexit.register(_shutdown)
-        _info = launch(_ti_init, arch, threads, offline_cache, debug)
+        _info = launch(_ti_init, arch, threads, offline_cache, debug, pin_workers)
         return _info
 
 

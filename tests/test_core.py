@@ -69,6 +69,24 @@ def test_backend_launch_from_other_thread_runs_on_owner():
         backend.launch(lambda: 1 / 0)
 
 
+def test_taichi_workers_pinned_one_per_core():
+    """On a CPU with two or more cores, init pins Taichi's worker threads (affinity.py): exactly
+    `threads` threads of this process are then bound to one core each, all different."""
+    import os
+
+    from panotaichi import affinity
+
+    info = backend.info()
+    cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
+    if info.arch != "cpu" or len(cpus) < 2 or info.threads < 2:
+        pytest.skip("pinning needs the CPU backend on two or more cores")
+    assert info.pinned and "pinned" in info.device
+    single = [os.sched_getaffinity(t) for t in affinity.thread_ids()]
+    single = [next(iter(m)) for m in single if len(m) == 1]
+    assert len(single) == info.threads
+    assert len(set(single)) == min(info.threads, len(cpus))
+
+
 def test_auto_arch_starts_without_a_display():
     """auto probes CUDA only: Taichi's own ti.gpu probe (OpenGL/GLES) segfaults on display-less
     machines with Mesa's libraries, and Mesa's software Vulkan must not win over the CPU.

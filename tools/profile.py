@@ -181,6 +181,8 @@ def main(argv=None) -> int:
     ap.add_argument("--stl", default="320x240,640x480", metavar="SIZES",
                     help="also time Spatial-Temporal Lifting (T=4) at these sizes, via tools/bench_stl.py; "
                          "empty to skip")
+    ap.add_argument("--no-pin", action="store_true",
+                    help="leave Taichi's CPU worker threads unpinned (see panotaichi/affinity.py)")
     args = ap.parse_args(argv)
     names = [c for c in args.cases.split(",") if c]
     bad = [c for c in names if c not in CASES]
@@ -189,7 +191,7 @@ def main(argv=None) -> int:
         return 2
     try:
         with contextlib.redirect_stdout(sys.stderr):
-            backend.init(arch=args.arch)
+            backend.init(arch=args.arch, pin_workers=not args.no_pin)
     except RuntimeError as e:  # e.g. --arch cuda on a machine without an NVIDIA GPU
         print(f"error: {e}", file=sys.stderr)
         return 2
