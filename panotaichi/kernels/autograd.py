@@ -17,10 +17,10 @@ from __future__ import annotations
 import torch
 
 from panotaichi import backend
-from panotaichi.kernels.binning import bin_pairs
+from panotaichi.kernels.binning import bin_pairs, chunk_counts
 from panotaichi.kernels.config import (BSTATE, FSTATE, GDATA, GOUT, LAYERS, NEAR, NOT_STOPPED,
                                        TILE, KernelConfig)
-from panotaichi.kernels.project import project_kernels
+from panotaichi.kernels.project import cull_factor, project_kernels
 from panotaichi.kernels.rasterize import cpu_schedule, raster_kernels
 from panotaichi.types import RenderOutput
 
@@ -40,11 +40,12 @@ def project_and_bin(cfg: KernelConfig, means, radius, opacity, vals, k4, width, 
     gdata = torch.empty(n_layers, n, GDATA, dtype=dt, device=dev)
     rect = torch.empty(n, 4, dtype=torch.int32, device=dev)
     n_tiles = torch.empty(n, dtype=torch.int32, device=dev)
+    counts, sched = chunk_counts(cfg, tiles_x * tiles_y, backend.info().threads, dev)
     if n:
-        project_kernels(cfg)[0](means, radius, opacity, vals, *k4, width, height, gdata, rect,
-                                n_tiles)
-    tile_start, pairs = bin_pairs(cfg, rect, n_tiles, means[:, 2], tiles_x * tiles_y, tiles_x,
-                                  backend.info().threads)
+        project_kernels(cfg)[0](means, radius, opacity, vals, cull_factor(opacity), *k4, width,
+                                height, tiles_x, *sched, gdata, rect, n_tiles, counts)
+    tile_start, pairs = bin_pairs(cfg, rect, n_tiles, means, counts, sched, tiles_x * tiles_y,
+                                  tiles_x)
     if tile_start.numel() > 1 and int((tile_start[1:] - tile_start[:-1]).max()) >= NOT_STOPPED:
         raise ValueError(f"more than {int(NOT_STOPPED)} Gaussians in one tile")  # "last" is a float
     return gdata, rect, tile_start, pairs

@@ -1,17 +1,18 @@
-"""Stage 2: Gaussian-tile pairs sorted by (tile, depth).
+"""Stage 2: Gaussian-tile pairs sorted by (tile, depth), ties by Gaussian index.
 
-Order: a stable sort of the visible Gaussians by depth, then a stable counting sort of their
-pairs by tile. Measured on the 2-core CPU, 76.8k Gaussians, one torch thread: torch.sort of the
-float depths 7.4 ms, of their int32 bit patterns 1.2 ms (positive IEEE floats order like their
-bits, and torch sorts integers by radix), an int64 (tile, rank) key sort of the 1.5x as many pairs
-3.9 ms. So: bit-pattern depth sort, then the counting sort.
+CPU path: a stable counting sort of the pairs by tile, in Gaussian index order, then each tile's
+list sorted by depth on its own (tile_sort.py). The counting sort is parallel: the Gaussians are
+cut into BIN_CHUNKS consecutive chunks; each chunk counts its pairs per tile, an exclusive prefix
+sum over (tile, chunk) gives every chunk its own cursor in every tile, and each chunk scatters in
+order, so each tile's list comes out in index order. Every pass reads the Gaussians in index
+order, one after another. This replaced a global depth sort of the Gaussians (torch.sort of the
+z bit patterns) followed by the counting sort in depth order: reading the tile rectangles in
+depth order was a cache miss per Gaussian, and the two gathers and the sort cost more than the
+per-tile sorts (binning at 320x240 4.3 -> 3.7 ms, at 640x480 16.2 -> 10.4 ms, same process).
 
-The counting sort is parallel and stable: the depth-ordered Gaussians are cut into BIN_CHUNKS
-consecutive chunks; each chunk counts its pairs per tile, an exclusive prefix sum over (tile,
-chunk) gives every chunk its own cursor in every tile, and each chunk scatters in order. A serial
-scatter cost 1.8 ms at 76.8k and grew to ~7 ms at 640x480, which broke the binning budget.
-On a GPU a few chunks would leave it idle, so there the pairs get (tile, rank) int64 keys and
-torch.sort (a CUDA radix sort), and the tile ranges come from searchsorted.
+GPU path: a few chunks would leave a GPU idle, so there the visible Gaussians are sorted by depth
+with torch.sort, the pairs get (tile, rank) int64 keys and torch.sort (a CUDA radix sort), and
+the tile ranges come from searchsorted.
 """
 
 import functools
@@ -21,59 +22,44 @@ import torch
 
 from panotaichi.kernels.config import BIN_CHUNKS, KernelConfig
 from panotaichi.kernels.tasks import spread, task_of
+from panotaichi.kernels.tile_sort import tile_sort_kernel
 
 
-@functools.lru_cache(maxsize=1)
-def binning_kernels():
-    """(chunk_count, chunk_scatter, emit_keys); integers only, so one compiled set serves all."""
+@functools.lru_cache(maxsize=None)
+def binning_kernels(dtype: str):
+    """(tile_scatter, emit_keys) for float32 or float64 ("f32", "f64") centres."""
+    real, key_t = (ti.f32, ti.i32) if dtype == "f32" else (ti.f64, ti.i64)
     iarr1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
+    karr1 = ti.types.ndarray(dtype=key_t, ndim=1)
     ivec4 = ti.types.ndarray(dtype=ti.types.vector(4, ti.i32), ndim=1)  # one access per rect
+    v3arr1 = ti.types.ndarray(dtype=ti.types.vector(3, real), ndim=1)
     larr1 = ti.types.ndarray(dtype=ti.i64, ndim=1)
 
     @ti.kernel
-    def chunk_count(ids: larr1,  # (M,) the visible Gaussians, by index
-                    perm: larr1,  # (M,) their front-to-back order: ids[perm[j]] is j-th nearest
-                    rect: ivec4,  # (N,) tile rectangles tx0, ty0, tx1, ty1
-                    tiles_x: ti.i32,
-                    n_chunks: ti.i32,
-                    iterations: ti.i32, chunk: ti.i32, threads: ti.i32,  # tasks.spread
-                    order: iarr1,  # out (M,) ids[perm]: Gaussian ids front to back
-                    rect_o: ivec4,  # out (M,) rect[order], for the scatter to read in order
-                    counts: iarr1):  # out (C*T,) zeroed: pairs per chunk and tile, chunk-major
-        m = ids.shape[0]
-        n_tiles = counts.shape[0] // n_chunks
+    def tile_scatter(rect: ivec4,  # (N,)
+                     n_tiles: iarr1,  # (N,)
+                     means: v3arr1,  # (N,3) camera-frame centres: z gives the depth key
+                     tiles_x: ti.i32,
+                     n_chunks: ti.i32,
+                     iterations: ti.i32, chunk: ti.i32, threads: ti.i32,  # tasks.spread
+                     cursor: iarr1,  # in/out (C*T,): next slot of each chunk in each tile
+                     keys: karr1,  # out (P,) each pair's depth key, binned by tile
+                     ids: iarr1):  # out (P,) each pair's Gaussian id, binned by tile
+        n = rect.shape[0]
+        n_tiles_total = cursor.shape[0] // n_chunks
         for it in range(iterations):  # one chunk per CPU task, interleaved (tasks.py)
             c = task_of(it, chunk, threads)
-            for j in range(c * m // n_chunks, (c + 1) * m // n_chunks if c < n_chunks else 0):
-                g = ti.cast(ids[perm[j]], ti.i32)
-                rc = rect[g]
-                order[j] = g
-                rect_o[j] = rc
-                for ty in range(rc[1], rc[3]):
-                    for tx in range(rc[0], rc[2]):
-                        t = c * n_tiles + ty * tiles_x + tx
-                        counts[t] = counts[t] + 1  # chunk-private: no atomic needed
-
-    @ti.kernel
-    def chunk_scatter(order: iarr1,  # (M,)
-                      rect: ivec4,  # (M,) in depth order
-                      tiles_x: ti.i32,
-                      n_chunks: ti.i32,
-                      iterations: ti.i32, chunk: ti.i32, threads: ti.i32,  # tasks.spread
-                      cursor: iarr1,  # in/out (C*T,): next slot of each chunk in each tile
-                      pairs: iarr1):  # out (P,) Gaussian ids sorted by (tile, depth)
-        m = order.shape[0]
-        n_tiles = cursor.shape[0] // n_chunks
-        for it in range(iterations):  # one chunk per CPU task, interleaved (tasks.py)
-            c = task_of(it, chunk, threads)
-            for j in range(c * m // n_chunks, (c + 1) * m // n_chunks if c < n_chunks else 0):
-                g = order[j]
-                rc = rect[j]
-                for ty in range(rc[1], rc[3]):
-                    for tx in range(rc[0], rc[2]):
-                        t = c * n_tiles + ty * tiles_x + tx
-                        pairs[cursor[t]] = g
-                        cursor[t] = cursor[t] + 1
+            for i in range(c * n // n_chunks, (c + 1) * n // n_chunks if c < n_chunks else 0):
+                if n_tiles[i] > 0:
+                    rc = rect[i]
+                    key = ti.bit_cast(means[i][2], key_t)  # z > NEAR > 0: orders like z
+                    for ty in range(rc[1], rc[3]):
+                        for tx in range(rc[0], rc[2]):
+                            t = c * n_tiles_total + ty * tiles_x + tx
+                            q = cursor[t]
+                            keys[q] = key
+                            ids[q] = i
+                            cursor[t] = q + 1
 
     @ti.kernel
     def emit_keys(order: iarr1,  # (M,) visible Gaussians front to back
@@ -93,65 +79,71 @@ def binning_kernels():
                     ids[k] = g
                     k += 1
 
-    return chunk_count, chunk_scatter, emit_keys
+    return tile_scatter, emit_keys
 
 
-def depth_ranks(z: torch.Tensor, n_tiles: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The Gaussians that touch a tile and their order front to back (ties by index):
-    ids (M,) int64 and perm (M,) int64, so that ids[perm] runs front to back.
-
-    z (N,) depths; n_tiles (N,) tiles each Gaussian touches (0 where culled).
-    """
-    itype = torch.int32 if z.dtype == torch.float32 else torch.int64
-    # Only the visible ones are sorted: a SLAM map seen from one of its views is mostly
-    # behind or beside the camera (a third of 300k visible, sort 9 -> 3 ms). Visible Gaussians
-    # have z > NEAR > 0, whose bit patterns sort like the values.
+def _gpu_bin_pairs(cfg: KernelConfig, rect, n_tiles, z, n_tiles_total: int, tiles_x: int):
+    """The GPU path of bin_pairs (see the module docstring)."""
+    emit_keys = binning_kernels(cfg.dtype)[1]
+    dev = z.device
+    # Only the visible ones are sorted: a SLAM map seen from one of its views is mostly behind
+    # or beside the camera. Visible Gaussians have z > NEAR > 0, whose bit patterns sort like
+    # the values (and integer sorts are radix sorts).
     ids = (n_tiles > 0).nonzero()[:, 0]
-    return ids, torch.sort(z[ids].view(itype), stable=True).indices
+    itype = torch.int32 if z.dtype == torch.float32 else torch.int64
+    order = ids[torch.sort(z[ids].view(itype), stable=True).indices].to(torch.int32)
+    counts = n_tiles[order.long()]
+    ends = torch.cumsum(counts, 0)
+    n_pairs = int(ends[-1]) if ends.numel() else 0
+    keys = torch.empty(n_pairs, dtype=torch.int64, device=dev)
+    pairs = torch.empty(n_pairs, dtype=torch.int32, device=dev)
+    if n_pairs:
+        emit_keys(order, (ends - counts).to(torch.int32), rect, tiles_x, keys, pairs)
+    # Keys are unique (one per Gaussian and tile), so an unstable sort is still deterministic.
+    keys, perm = torch.sort(keys)
+    bounds = torch.arange(n_tiles_total + 1, device=dev, dtype=torch.int64) * order.shape[0]
+    tile_start = torch.searchsorted(keys, bounds).to(torch.int32)
+    return tile_start, pairs[perm]
 
 
-def bin_pairs(cfg: KernelConfig, rect: torch.Tensor, n_tiles: torch.Tensor, z: torch.Tensor,
-              n_tiles_total: int, tiles_x: int, threads: int) -> tuple[torch.Tensor, torch.Tensor]:
+def chunk_counts(cfg: KernelConfig, n_tiles_total: int, threads: int, device):
+    """The counting sort's first pass, done by the projection (project.py): returns the zeroed
+    table counts (C*T,) int32 it fills (one entry on the GPU path, which does not use it) and
+    the chunk schedule (C, iterations, chunk, threads) that it and tile_scatter run on."""
+    n_chunks = 1 if cfg.gpu else BIN_CHUNKS
+    counts = torch.zeros(n_chunks * n_tiles_total if not cfg.gpu else 1, dtype=torch.int32,
+                         device=device)
+    return counts, (n_chunks, *spread(n_chunks, threads), threads)
+
+
+def bin_pairs(cfg: KernelConfig, rect: torch.Tensor, n_tiles: torch.Tensor, means: torch.Tensor,
+              counts: torch.Tensor, sched: tuple, n_tiles_total: int,
+              tiles_x: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Sort the Gaussian-tile pairs; returns tile_start (T+1,) int32 and pairs (P,) int32.
 
-    rect (N,4) int32 tile rectangles; n_tiles (N,) int32 tiles in each; z (N,) depths;
-    n_tiles_total = T; threads: Taichi's CPU threads. Owner thread only.
+    rect (N,4) int32 tile rectangles; n_tiles (N,) int32 tiles in each (0: culled); means (N,3)
+    camera-frame centres (contiguous); counts and sched from chunk_counts, counts filled by the
+    projection; n_tiles_total = T. Owner thread only.
     """
-    chunk_count, chunk_scatter, emit_keys = binning_kernels()
-    dev = z.device
-    ids, perm = depth_ranks(z, n_tiles)
     if cfg.gpu:
-        order = ids[perm].to(torch.int32)
-        counts = n_tiles[order.long()]
-        ends = torch.cumsum(counts, 0)
-        n_pairs = int(ends[-1]) if ends.numel() else 0
-        keys = torch.empty(n_pairs, dtype=torch.int64, device=dev)
-        pairs = torch.empty(n_pairs, dtype=torch.int32, device=dev)
-        if n_pairs:
-            emit_keys(order, (ends - counts).to(torch.int32), rect, tiles_x, keys, pairs)
-        # Keys are unique (one per Gaussian and tile), so an unstable sort is still deterministic.
-        keys, perm = torch.sort(keys)
-        bounds = torch.arange(n_tiles_total + 1, device=dev, dtype=torch.int64) * order.shape[0]
-        tile_start = torch.searchsorted(keys, bounds).to(torch.int32)
-        return tile_start, pairs[perm]
-    m = ids.shape[0]
-    n_chunks = max(1, min(BIN_CHUNKS, m))
-    sched = (*spread(n_chunks, threads), threads)
-    # The count pass gathers the ids and rectangles into depth order as it reads them, so the
-    # scatter reads them sequentially (reading rect[order[j]] in both passes was a cache miss
-    # per Gaussian: 6 ms of count at 640x480); torch's gathers did the same in 7 ms there.
-    order = torch.empty(m, dtype=torch.int32, device=dev)
-    rect_o = torch.empty(m, 4, dtype=torch.int32, device=dev)
-    counts = torch.zeros(n_chunks * n_tiles_total, dtype=torch.int32, device=dev)
-    if m:
-        chunk_count(ids, perm, rect, tiles_x, n_chunks, *sched, order, rect_o, counts)
+        return _gpu_bin_pairs(cfg, rect, n_tiles, means[:, 2], n_tiles_total, tiles_x)
+    tile_scatter, _ = binning_kernels(cfg.dtype)
+    dev = means.device
+    n_chunks, threads = sched[0], sched[-1]
     flat = counts.view(n_chunks, n_tiles_total).T.reshape(-1)  # tile-major: the pairs' order
     ends = torch.cumsum(flat, 0, dtype=torch.int32)
     cursor = (ends - flat).view(n_tiles_total, n_chunks).T.contiguous()  # (C,T) chunk-major
     tile_start = torch.zeros(n_tiles_total + 1, dtype=torch.int32, device=dev)
     tile_start[:-1] = cursor[0]
-    tile_start[-1] = int(ends[-1])
-    pairs = torch.empty(int(ends[-1]), dtype=torch.int32, device=dev)
-    if pairs.numel():
-        chunk_scatter(order, rect_o, tiles_x, n_chunks, *sched, cursor.view(-1), pairs)
+    n_pairs = int(ends[-1])
+    tile_start[-1] = n_pairs
+    pairs = torch.empty(n_pairs, dtype=torch.int32, device=dev)
+    if n_pairs:
+        # Both halves of keys and ids: the binned pairs, then the per-tile sort's scratch.
+        key_dtype = torch.int32 if means.dtype == torch.float32 else torch.int64
+        keys = torch.empty(2 * n_pairs, dtype=key_dtype, device=dev)
+        ids = torch.empty(2 * n_pairs, dtype=torch.int32, device=dev)
+        tile_scatter(rect, n_tiles, means, tiles_x, *sched, cursor.view(-1), keys, ids)
+        tile_sort_kernel(key_dtype == torch.int64)(tile_start, *spread(n_tiles_total, threads),
+                                                    threads, keys, ids, pairs)
     return tile_start, pairs
