@@ -21,6 +21,7 @@ class BackendConfig:
     threads: int = 0  # Taichi CPU threads; 0 = all cores
     torch_threads: int = 1  # see backend.init for why 1
     offline_cache: bool = True
+    pin_workers: bool = True  # CPU: pin Taichi's worker threads one per core (affinity.py)
 
 
 @dataclass(frozen=True)

@@ -116,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     run_dir = Path(args.resume) if args.resume else Path(args.out) if args.out else default_run_dir(args.dataset)
     b = cfg.backend
     info = backend.init(arch=b.arch, threads=b.threads or None, offline_cache=b.offline_cache,
-                        torch_threads=b.torch_threads)
+                        torch_threads=b.torch_threads, pin_workers=b.pin_workers)
     print(f"panotaichi stream: {args.dataset} -> {run_dir} (Taichi on {info.arch}: {info.device}; "
           f"{'sequential' if cfg.pipeline.sequential else 'threaded'})", file=sys.stderr)
     try:
