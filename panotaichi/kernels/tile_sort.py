@@ -13,9 +13,10 @@ key span is 19-23 bits there. Per tile, in the tile's own stretch of the buffers
   own span; then one insertion sort over the whole tile mends the small buckets, where few
   inversions are left.
 Measured on the 2-core CPU, the 140k pairs of the 320x240 first frame: three LSD passes over
-every tile 3.1 ms CPU, this 1.7 ms wall (3.0 CPU). It replaced a global torch.sort of the
+every tile 3.6 ms of CPU time; this scheme 3.0 ms with its histograms in a scratch ndarray, 2.0
+ms (1.2 ms wall) with them on the stack (_count_pass). It replaced a global torch.sort of the
 Gaussians by depth, whose gathers into depth order (a cache miss per Gaussian) cost more than
-the sort (binning 4.3 -> 3.7 ms there, 16.2 -> 10.4 ms at 640x480).
+the sort (binning.py).
 """
 
 import functools
