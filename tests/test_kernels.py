@@ -194,7 +194,18 @@ def test_bad_inputs():
         render(*tensors, K, 0, 8)
     bad = tensors[0].clone()
     bad[3, 0] = float("nan")
-    with pytest.raises(ValueError, match="non-finite"):
+    with pytest.raises(ValueError, match="means_cam has non-finite"):
         render(bad, *tensors[1:], K, 8, 8)
+    t = [x.clone() for x in tensors]
+    t[6][2] = float("inf")
+    with pytest.raises(ValueError, match="sem_opacity has non-finite"):
+        render(*t, K, 8, 8)
+    t = [x.clone() for x in tensors]
+    t[2][0], t[2][1] = float("inf"), -float("inf")  # they sum to NaN, not to a finite total
+    with pytest.raises(ValueError, match="^radius has non-finite"):
+        render(*t, K, 8, 8)
+    t = [x.double() for x in tensors]
+    t[0][:2, 2] = 1e308  # finite values whose sum overflows: not refused
+    render(*t, K.double(), 8, 8)
     with pytest.raises(TypeError, match="float32 or float64"):
         render(tensors[0].half(), *tensors[1:], K, 8, 8)

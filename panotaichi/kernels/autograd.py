@@ -178,13 +178,18 @@ def _check(means_cam, per_gaussian: dict, K, width, height, tile) -> None:
         if not isinstance(t, torch.Tensor) or tuple(t.shape) != want:
             raise ValueError(f"{name} must have shape {want}, not {getattr(t, 'shape', t)}")
     # Geometry decides which tiles and pixels get written: a NaN there must not reach the
-    # kernels' integer casts (fast math drops NaN checks), so it is refused here.
-    for name in ("radius", "opacity", "sem_radius", "sem_opacity"):
-        t, _, used = per_gaussian[name]
-        if used and not bool(torch.isfinite(t).all()):
-            raise ValueError(f"{name} has non-finite values")
-    if not bool(torch.isfinite(means_cam).all()):
-        raise ValueError("means_cam has non-finite values")
+    # kernels' integer casts (fast math drops NaN checks), so it is refused here. One sum per
+    # tensor and one sync: a finite total proves every value finite, and only a non-finite one
+    # (an inf or NaN, or an overflow) pays for the exact per-tensor test that names the culprit.
+    # isfinite().all() on each was 0.3 ms per render call, 3% of a SLAM frame.
+    geometry = {name: per_gaussian[name][0] for name in ("radius", "opacity", "sem_radius",
+                                                         "sem_opacity") if per_gaussian[name][2]}
+    geometry["means_cam"] = means_cam
+    total = sum(t.detach().sum(dtype=torch.float64) for t in geometry.values())
+    if not bool(torch.isfinite(total)):
+        for name, t in geometry.items():
+            if not bool(torch.isfinite(t).all()):
+                raise ValueError(f"{name} has non-finite values")
     if not isinstance(K, torch.Tensor) or tuple(K.shape) != (3, 3):
         raise ValueError(f"K must be a (3,3) tensor, not {getattr(K, 'shape', K)}")
     k = K.detach()
