@@ -297,3 +297,21 @@ def test_track_runs_beside_map_on_a_consistent_snapshot(frames):
     t.join()
     assert not errors and np.isfinite(r1.pose).all() and r1.iterations > 0
     assert core._snapshot.means.shape[0] == core.gmap.n
+
+
+def test_masked_l1_against_a_plain_loop():
+    """Mean (and sum) of per-pixel L1 over the mask, channels added; values outside the mask,
+    an inf among them, take no part; an empty mask gives 0."""
+    from panotaichi.slam.losses import masked_l1
+
+    g = torch.Generator().manual_seed(4)
+    pred, target = torch.rand(5, 7, 3, generator=g), torch.rand(5, 7, 3, generator=g)
+    mask = torch.rand(5, 7, generator=g) > 0.4
+    pred[~mask] = float("inf")
+    want = [float((pred[r, c] - target[r, c]).abs().sum()) for r in range(5) for c in range(7)
+            if mask[r, c]]
+    assert float(masked_l1(pred, target, mask, reduce="sum")) == pytest.approx(sum(want))
+    assert float(masked_l1(pred, target, mask)) == pytest.approx(sum(want) / len(want))
+    assert float(masked_l1(pred[..., 0], target[..., 0], mask)) == pytest.approx(
+        float((pred[..., 0] - target[..., 0]).abs()[mask].mean()))
+    assert float(masked_l1(pred, target, torch.zeros_like(mask))) == 0.0

@@ -13,10 +13,13 @@ def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, redu
     err = (pred - target).abs()
     if err.ndim == 3:
         err = err.sum(-1)  # channels of a pixel add up, as SplaTAM's per-pixel colour L1
-    err = err[mask]
+    # A select, not err[mask]: boolean indexing is a nonzero and a gather (and a scatter in
+    # backward), twice the time at 320x240 (1.5 vs 0.7 ms with backward); a select, unlike a
+    # product with the mask, keeps an inf outside the mask out of the sum.
+    total = torch.where(mask, err, 0.0).sum()
     if reduce == "sum":
-        return err.sum()
-    return err.sum() / max(int(mask.sum()), 1)
+        return total
+    return total / max(int(mask.sum()), 1)
 
 
 @functools.lru_cache(maxsize=8)
