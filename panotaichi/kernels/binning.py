@@ -8,8 +8,9 @@ order, so each tile's list comes out in index order. Every pass reads the Gaussi
 order, one after another. This replaced a global depth sort of the Gaussians (torch.sort of the
 z bit patterns) followed by the counting sort in depth order: reading the tile rectangles in
 depth order was a cache miss per Gaussian, and the two gathers and the sort cost more than the
-per-tile sorts (binning at 320x240 4.3 -> 3.7 ms, at 640x480 16.2 -> 10.4 ms, one process). The
-count pass rides in the projection kernel (project.py).
+per-tile sorts (in one process, before the stack histograms and the pinned workers: binning at
+320x240 4.3 -> 3.7 ms, at 640x480 16.2 -> 10.4 ms; tools/profile.py's figures are in the README).
+The count pass rides in the projection kernel (project.py).
 
 GPU path: a few chunks would leave a GPU idle, so there the visible Gaussians are sorted by depth
 with torch.sort, the pairs get (tile, rank) int64 keys and torch.sort (a CUDA radix sort), and
