@@ -98,7 +98,8 @@ def _ti_init(arch: str, threads: int, offline_cache: bool, debug: bool,
     name = {ti.x64: "cpu", ti.arm64: "cpu", ti.cuda: "cuda", ti.vulkan: "vulkan"}.get(got, str(got))
     if arch not in ("auto", name):
         raise RuntimeError(f"Taichi could not start on arch={arch} (got {name})")
-    pinned = name == "cpu" and pin_workers and affinity.pin_workers(affinity.thread_ids() - existing, threads)
+    pinned = (name == "cpu" and pin_workers
+              and affinity.pin_workers(affinity.thread_ids() - existing, threads))
     device = f"{os.cpu_count()} CPU threads" if name == "cpu" else name
     if pinned:
         device += ", workers pinned one per core"

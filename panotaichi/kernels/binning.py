@@ -23,7 +23,7 @@ import taichi as ti
 import torch
 
 from panotaichi.kernels.config import BIN_CHUNKS, KernelConfig
-from panotaichi.kernels.tasks import spread, task_of
+from panotaichi.kernels.tasks import chunk_range, spread, task_of
 from panotaichi.kernels.tile_sort import tile_sort_kernel
 
 
@@ -51,7 +51,8 @@ def binning_kernels(dtype: str):
         n_tiles_total = cursor.shape[0] // n_chunks
         for it in range(iterations):  # one chunk per CPU task, interleaved (tasks.py)
             c = task_of(it, chunk, threads)
-            for i in range(c * n // n_chunks, (c + 1) * n // n_chunks if c < n_chunks else 0):
+            lo, hi = chunk_range(c, n, n_chunks)
+            for i in range(lo, hi):
                 if n_tiles[i] > 0:
                     rc = rect[i]
                     key = ti.bit_cast(means[i][2], key_t)  # z > NEAR > 0: orders like z

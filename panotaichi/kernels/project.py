@@ -14,7 +14,7 @@ import torch
 
 from panotaichi.kernels.config import (ALPHA_MIN, CULL_MARGIN, CULL_PAD, GDATA, GOUT, LOG_255,
                                        NEAR, KernelConfig)
-from panotaichi.kernels.tasks import task_of
+from panotaichi.kernels.tasks import chunk_range, task_of
 
 
 def cull_factor(opacity: torch.Tensor) -> torch.Tensor:
@@ -110,7 +110,8 @@ def project_kernels(cfg: KernelConfig):
             n_tiles_total = counts.shape[0] // n_chunks
             for it in range(iterations):  # one chunk per CPU task, interleaved (tasks.py)
                 c = task_of(it, chunk, threads)
-                for i in range(c * n // n_chunks, (c + 1) * n // n_chunks if c < n_chunks else 0):
+                lo, hi = chunk_range(c, n, n_chunks)
+                for i in range(lo, hi):
                     rc = project_one(i, means, radius, opacity, vals, cull, fx, fy, cx, cy,
                                      width, height, gdata)
                     rect[i] = rc

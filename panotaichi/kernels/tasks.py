@@ -29,3 +29,13 @@ def spread(n_tasks: int, threads: int) -> tuple[int, int]:
 def task_of(i, chunk, threads):
     """The task that loop iteration i runs (>= n_tasks: none)."""
     return (i % chunk) * threads + i // chunk
+
+
+@ti.func
+def chunk_range(c, n, n_chunks):
+    """(lo, hi): the items of chunk c when n items are cut into n_chunks consecutive chunks;
+    empty for the padding tasks c >= n_chunks of an interleaved loop."""
+    lo, hi = 0, 0
+    if c < n_chunks:
+        lo, hi = c * n // n_chunks, (c + 1) * n // n_chunks
+    return lo, hi
