@@ -117,6 +117,17 @@ class PanopticConfig:
 
 
 @dataclass(frozen=True)
+class SegmentConfig:
+    """The 2D segmentation stage (`stream --segment`, `panotaichi label`)."""
+
+    segmenter: str = ""  # a built-in name or module:attribute; empty = the scene's panoptic_pred/ labels
+    stuff: str = "auto"  # geometry | none | auto (geometry with a built-in segmenter, none with the user's)
+    confidence: float = 0.25  # detections scored below it are dropped
+    iou: float = 0.45  # non-maximum suppression overlap
+    image_size: int = 640  # the model's input: the longer image side, in pixels
+
+
+@dataclass(frozen=True)
 class STLConfig:
     enabled: bool = True
     frames: int = 4  # T
@@ -190,6 +201,7 @@ class Config:
     densify: DensifyConfig = field(default_factory=DensifyConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
     panoptic: PanopticConfig = field(default_factory=PanopticConfig)
+    segment: SegmentConfig = field(default_factory=SegmentConfig)
     stl: STLConfig = field(default_factory=STLConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     record: RecordConfig = field(default_factory=RecordConfig)

@@ -93,7 +93,8 @@ class Frame:
     """One RGB-D frame as a reader yields it; later stages add to `extras`, never mutate inputs.
 
     color (H,W,3) uint8 RGB; depth (H,W) float32 metres, 0 = invalid; pose_gt (4,4) float64
-    camera-to-world or None.
+    camera-to-world or None. stored_color (h,w,3) uint8: the colour image as stored, at its own
+    size and camera (see io.registration.StoredColor), when a segmenter needs it; else None.
     """
 
     index: int  # position in the (sliced) sequence: 0, 1, 2, ...
@@ -106,6 +107,7 @@ class Frame:
     pose_gt: np.ndarray | None = None
     pseudo_labels: PanopticLabels | None = None
     gt_labels: PanopticLabels | None = None
+    stored_color: np.ndarray | None = None
     extras: dict = field(default_factory=dict)
 
     def with_(self, **changes) -> "Frame":

@@ -228,7 +228,8 @@ def test_resize_size_and_scale(tmp_path):
     frames = make_frames(3)
     root = write_7scenes(tmp_path / "s", frames)
     write_labels(root, [f"frame-{i:06d}" for i in range(3)])
-    scene = open_scene(root, ReaderConfig(size="16x12"))
+    # Colour as stored: this checks resizing alone (registration moves labels with the colour).
+    scene = open_scene(root, ReaderConfig(size="16x12", register_color=False))
     assert scene.intrinsics == K.resized(16, 12)
     f = scene.frame(0)
     assert f.color.shape == (12, 16, 3) and f.depth.shape == (12, 16) and f.intrinsics == scene.intrinsics

@@ -30,7 +30,8 @@ bag) and write the run folder:
 Tracking, mapping, panoptic lifting and recording run as threads joined by bounded queues
 (tracking of frame t+1 overlaps mapping of frame t). A failing stage or Ctrl-C stops every
 stage; the trajectory so far, a checkpoint and a complete .rrd are written before exiting
-(exit code 130 for Ctrl-C). Scenes without pseudo-labels (panoptic_pred/) run geometry only.
+(exit code 130 for Ctrl-C). Scenes without pseudo-labels (panoptic_pred/) run geometry only,
+unless --segment labels the frames as they stream (a segmentation stage before tracking).
 
 Configuration: defaults < the dataset preset (the detected layout) < --config FILE < --set and
 the options below. Every field is listed in a run's config.toml; those of the pipeline:
@@ -52,6 +53,13 @@ def add_parser(subparsers) -> None:
                    help="map at the dataset's ground-truth poses instead of tracking (tracking.use_gt_poses)")
     p.add_argument("--no-panoptic", action="store_true",
                    help="geometry only: no panoptic lifting even when the scene has pseudo-labels")
+    p.add_argument("--segment", metavar="NAME", default=None,
+                   help="label each frame with a 2D segmenter as it streams (yolov7-seg, yolov5s-seg from the "
+                        "labels extra, or module:attribute) instead of reading panoptic_pred/; the labels are "
+                        "also written to RUN/panoptic_pred/")
+    p.add_argument("--stuff", choices=["geometry", "none", "auto"], default=None,
+                   help="with --segment: floor / wall / ceiling from the depth image (auto, the default: with a "
+                        "built-in segmenter)")
     p.add_argument("--sequential", action="store_true",
                    help="run the same stages one after another in one thread (debugging, determinism)")
     viewer = p.add_mutually_exclusive_group()
@@ -89,6 +97,10 @@ def build_config(args: argparse.Namespace) -> Config:
         over.setdefault("panoptic", {})["enabled"] = False
     if args.sequential:
         over.setdefault("pipeline", {})["sequential"] = True
+    if args.segment is not None:
+        over.setdefault("segment", {})["segmenter"] = args.segment
+    if args.stuff is not None:
+        over.setdefault("segment", {})["stuff"] = args.stuff
     if args.spawn:
         over.setdefault("record", {})["spawn"] = True
     if args.connect is not None:

@@ -72,8 +72,9 @@ def _source(path: Path, layout: str, cfg: ReaderConfig) -> Source:
     return FILE_LAYOUTS[layout](path)
 
 
-def open_scene(path: str | Path, cfg: ReaderConfig | None = None) -> Scene:
-    """Open the scene at `path` (folder or .mcap) with the reader options of `cfg`."""
+def open_scene(path: str | Path, cfg: ReaderConfig | None = None, pseudo_labels: bool = True) -> Scene:
+    """Open the scene at `path` (folder or .mcap) with the reader options of `cfg`; pseudo_labels
+    False leaves its panoptic_pred/ unread (when a segmenter makes the labels instead)."""
     cfg = cfg or ReaderConfig()
     p = Path(path)
     if cfg.format not in ("auto", "") + LAYOUTS:
@@ -85,7 +86,7 @@ def open_scene(path: str | Path, cfg: ReaderConfig | None = None) -> Scene:
     try:
         if not src.entries:
             raise InputError(f"{layout} scene has no frames", p)
-        return Scene(src, cfg)
+        return Scene(src, cfg, pseudo_labels=pseudo_labels)
     except BaseException:
         src.close()
         raise

@@ -103,16 +103,40 @@ def _write_atomic(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-class PanopticWriter:
-    """Writes a COCO panoptic folder; panoptic.json is rewritten after every frame so that a
-    crash leaves a consistent folder of the frames done so far."""
+def read_written(folder: str | Path) -> tuple[dict, list[dict]]:
+    """What an earlier PanopticWriter left in `folder`: panoptic.json's `info` and the annotations
+    whose PNG exists ({} and [] for a folder without one); InputError when the JSON is unreadable."""
+    path = Path(folder) / JSON_NAME
+    if not path.is_file():
+        return {}, []
+    try:
+        data = json.loads(path.read_text())
+        anns = [a for a in data["annotations"] if (Path(folder) / a["file_name"]).is_file()]
+        return dict(data.get("info") or {}), anns
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise InputError(f"not a COCO panoptic JSON ({type(e).__name__}: {e})", path) from None
 
-    def __init__(self, folder: str | Path, categories: dict[int, Category], flush_every: int = 1):
+
+class PanopticWriter:
+    """Writes a COCO panoptic folder; panoptic.json is rewritten after every `flush_every` frames
+    so that a crash leaves a consistent folder of the frames done so far.
+
+    info: panoptic.json's "info" (what made the labels); annotations: frames already in the
+    folder to keep (`read_written`), so that an interrupted labelling continues.
+    """
+
+    def __init__(self, folder: str | Path, categories: dict[int, Category], flush_every: int = 1,
+                 info: dict | None = None, annotations: list[dict] | None = None):
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.categories = categories
         self.flush_every = max(1, flush_every)
-        self._annotations: list[dict] = []
+        self.info = info
+        self._annotations: list[dict] = list(annotations or [])
+
+    def done(self) -> set[str]:
+        """Stems of the frames written (or kept) so far."""
+        return {Path(a["file_name"]).stem for a in self._annotations}
 
     def write(self, stem: str, ids: np.ndarray, segments: dict[int, Segment], image_id: int | None = None) -> None:
         """ids (H,W) int; segments: id -> Segment for every non-zero id present."""
@@ -132,6 +156,7 @@ class PanopticWriter:
             if s.score is not None:
                 info["score"] = float(s.score)
             infos.append(info)
+        self._annotations = [a for a in self._annotations if Path(a["file_name"]).stem != stem]
         self._annotations.append({"file_name": f"{stem}.png",
                                   "image_id": stem if image_id is None else image_id,
                                   "segments_info": infos})
@@ -142,6 +167,8 @@ class PanopticWriter:
         data = {"categories": [{"id": c.id, "name": c.name, "isthing": int(c.isthing), "color": list(c.color)}
                                for c in self.categories.values()],
                 "annotations": self._annotations}
+        if self.info:
+            data = {"info": self.info, **data}
         _write_atomic(self.folder / JSON_NAME, json.dumps(data).encode())
 
     def close(self) -> None:

@@ -20,7 +20,7 @@ from panotaichi.errors import InputError
 from panotaichi.geometry import make_pose, quat_to_rotmat
 from panotaichi.io.images import (check_pose, check_same_size, read_color, read_depth_png, read_pose_file,
                                   resize_color)
-from panotaichi.io.registration import SEVEN_SCENES_COLOR, register_color
+from panotaichi.io.registration import SEVEN_SCENES_COLOR, ColorCamera
 from panotaichi.types import Intrinsics
 
 
@@ -45,9 +45,11 @@ class Source:
     entries: list[Entry]
     has_poses: bool
     details: dict[str, str] = {}  # layout-specific facts `info` shows (topics, where the camera came from)
+    color_camera: ColorCamera | None = None  # set where the stored colour comes from another camera
 
     def load(self, e: Entry) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """-> colour (H,W,3) uint8 RGB, depth (H,W) float32 m, pose (4,4) c2w or None, at native size."""
+        """-> colour (H,W,3) uint8 RGB as stored (in `color_camera` where set), depth (H,W) float32 m,
+        pose (4,4) c2w or None, at native size."""
         raise NotImplementedError
 
     def close(self) -> None:
@@ -315,15 +317,16 @@ SEVEN_SCENES_DEFAULT = (585.0, 585.0, 320.0, 240.0)
 class SevenScenesSource(Source):
     """Microsoft 7-Scenes: frame-%06d.color.{jpg,png}, .depth.png (mm; 0 and 65535 invalid), .pose.txt.
 
-    The intrinsics are the depth camera's. With `register_color`, colour is resampled into the
-    depth camera (`SEVEN_SCENES_COLOR`): the Kinect's two sensors are not registered.
+    The intrinsics are the depth camera's. With `register_color`, `color_camera` says where the
+    stored colour comes from (`SEVEN_SCENES_COLOR`), and the Scene resamples colour and labels into
+    the depth camera: the Kinect's two sensors are not registered.
     """
 
     layout = "7scenes"
 
     def __init__(self, root: Path, register_color: bool = True):
         self.root = root
-        self.register = register_color
+        self.color_camera = SEVEN_SCENES_COLOR if register_color else None
         colors = _numbered(root, "frame-*.color.jpg") or _numbered(root, "frame-*.color.png")
         if not colors:
             raise InputError("not a 7-Scenes scene: no frame-%06d.color.jpg or .png", root)
@@ -348,8 +351,6 @@ class SevenScenesSource(Source):
         _check_native(color, self.intrinsics, e.color)
         depth = read_depth_png(e.depth, 1000.0, invalid=(0, 65535))
         check_same_size(color, depth, e.depth)
-        if self.register:
-            color = register_color(color, depth, self.intrinsics, SEVEN_SCENES_COLOR)
         return color, depth, read_pose_file(e.pose) if self.has_poses else None
 
 

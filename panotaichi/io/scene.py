@@ -12,6 +12,7 @@ from panotaichi.io.images import resize_color, resize_nearest
 from panotaichi.io.labels import PanopticFolder
 from panotaichi.io.layouts import Entry, Source
 from panotaichi.io.prefetch import Prefetcher
+from panotaichi.io.registration import StoredColor, register_color
 from panotaichi.types import Category, Frame, Intrinsics, PanopticLabels
 
 log = logging.getLogger(__name__)
@@ -45,9 +46,14 @@ class Scene:
     `cfg.prefetch` frames ahead on a background thread. Under `skip_bad_frames`, iteration skips
     a frame whose files are bad with a warning and counts it in `scene.skipped` (its index is
     then missing from the sequence); otherwise the InputError stops it.
+
+    Colour from a camera beside the depth camera (`Source.color_camera`) is registered into the
+    depth camera, and so are the label files, which share the stored colour's pixels
+    (`scene.stored`). With `keep_stored_color` set, each frame also carries the colour as stored
+    (`Frame.stored_color`, native size), for a segmenter to label.
     """
 
-    def __init__(self, source: Source, cfg: ReaderConfig):
+    def __init__(self, source: Source, cfg: ReaderConfig, pseudo_labels: bool = True):
         if cfg.start < 0 or cfg.stride < 1 or cfg.max_frames < 0:
             raise ConfigError(f"reader: need start >= 0, stride >= 1, max_frames >= 0 "
                               f"(got {cfg.start}, {cfg.stride}, {cfg.max_frames})")
@@ -67,7 +73,9 @@ class Scene:
         self.intrinsics = source.intrinsics.resized(w, h) if (w, h) != (source.intrinsics.width,
                                                                         source.intrinsics.height) else source.intrinsics
         self.has_poses = source.has_poses
-        self._pred, self._pred_stems = self._labels(PRED_DIR)
+        self.stored = StoredColor(source.color_camera, (source.intrinsics.width, source.intrinsics.height))
+        self.keep_stored_color = False
+        self._pred, self._pred_stems = self._labels(PRED_DIR) if pseudo_labels else (None, set())
         self._gt, self._gt_stems = self._labels(GT_DIR)
         self.has_pseudo_labels = self._pred is not None
         self.has_gt_labels = self._gt is not None
@@ -90,7 +98,7 @@ class Scene:
     # ---------------------------------------------------------------- decoding one frame
 
     def _load_labels(self, folder: PanopticFolder | None, stems: set[str], e: Entry,
-                     native: tuple[int, int]) -> PanopticLabels | None:
+                     native: tuple[int, int], depth: np.ndarray) -> PanopticLabels | None:
         if folder is None or e.name not in stems:
             return None  # this frame is not annotated
         lab = folder.load(e.name)
@@ -99,7 +107,7 @@ class Scene:
         if abs(w / h - native[0] / native[1]) > 0.01 * native[0] / native[1]:
             raise InputError(f"label image is {w}x{h}, which does not fit frames of {native[0]}x{native[1]}",
                              folder.folder / f"{e.name}.png")
-        lab.ids = resize_nearest(lab.ids, self.intrinsics.width, self.intrinsics.height)
+        lab.ids = self.stored.ids_to_frame(lab.ids, depth, self.intrinsics)
         return lab
 
     def frame(self, i: int) -> Frame:
@@ -107,16 +115,18 @@ class Scene:
         if not 0 <= i < len(self.entries):
             raise IndexError(f"frame {i} out of range (scene has {len(self.entries)})")
         e = self.entries[i]
-        color, depth, pose = self._src.load(e)
-        native = (color.shape[1], color.shape[0])
+        stored, depth_native, pose = self._src.load(e)
+        native = (stored.shape[1], stored.shape[0])
+        cam = self._src.color_camera
+        color = stored if cam is None else register_color(stored, depth_native, self.native_intrinsics, cam)
         W, H = self.intrinsics.width, self.intrinsics.height
+        depth = np.ascontiguousarray(resize_nearest(depth_native, W, H), dtype=np.float32)
         return Frame(
             index=i, frame_id=e.frame_id, timestamp=e.timestamp, name=e.name,
-            color=resize_color(color, W, H),
-            depth=np.ascontiguousarray(resize_nearest(depth, W, H), dtype=np.float32),
-            intrinsics=self.intrinsics, pose_gt=pose,
-            pseudo_labels=self._load_labels(self._pred, self._pred_stems, e, native),
-            gt_labels=self._load_labels(self._gt, self._gt_stems, e, native),
+            color=resize_color(color, W, H), depth=depth, intrinsics=self.intrinsics, pose_gt=pose,
+            pseudo_labels=self._load_labels(self._pred, self._pred_stems, e, native, depth),
+            gt_labels=self._load_labels(self._gt, self._gt_stems, e, native, depth),
+            stored_color=stored if self.keep_stored_color else None,
         )
 
     # ---------------------------------------------------------------- streaming

@@ -37,8 +37,8 @@ from panotaichi.io import open_scene
 from panotaichi.io.labels import PanopticWriter
 from panotaichi.pipeline.checkpoint import load_checkpoint, save_checkpoint
 from panotaichi.pipeline.runner import Runner, StageError, parse_fail_at
-from panotaichi.pipeline.stages import (LiftingStage, MapClock, MappingStage, RecordingStage, TrackingStage,
-                                       Trajectory, to_numpy)
+from panotaichi.pipeline.stages import (LiftingStage, MapClock, MappingStage, RecordingStage, SegmentationStage,
+                                       TrackingStage, Trajectory, to_numpy)
 from panotaichi.record.mcap_writer import McapRecorder
 from panotaichi.record.readback import rerun_cli
 from panotaichi.record.rerun_recorder import RerunRecorder
@@ -61,6 +61,13 @@ def default_lifter(cfg: Config, intrinsics, categories, gmap):
     except ImportError as e:
         return None, f"panoptic lifting is not available in this build ({e})"
     return PanopticLifter(cfg, intrinsics, categories, gmap), None
+
+
+def default_labeler(cfg: Config):
+    """The segmentation stage's labeller for `segment.segmenter` (UserError when it cannot be had)."""
+    from panotaichi.segment import FrameLabeler, make_segmenter, stuff_enabled
+
+    return FrameLabeler(make_segmenter(cfg.segment), stuff_enabled(cfg.segment))
 
 
 def _say(msg: str) -> None:
@@ -110,12 +117,14 @@ def _offset_frames(scene, offset: int):
 
 
 def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool = False, evaluate: bool = False,
-        core_factory=default_core, lifter_factory=default_lifter, progress: bool = True) -> dict:
+        core_factory=default_core, lifter_factory=default_lifter, labeler_factory=default_labeler,
+        progress: bool = True) -> dict:
     """Run SLAM on the scene into run_dir; returns metrics.json's contents.
 
     Raises StageError when a stage fails and KeyboardInterrupt on Ctrl-C, after writing what
     was done so far. `core_factory(cfg, intrinsics)` and `lifter_factory(cfg, intrinsics,
-    categories, gmap) -> (lifter or None, reason)` build the stage objects.
+    categories, gmap) -> (lifter or None, reason)` and `labeler_factory(cfg)` (with
+    `segment.segmenter` set) build the stage objects.
     """
     run_dir = Path(run_dir)
     fail_at = parse_fail_at(cfg.pipeline.fail_at)
@@ -124,11 +133,14 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
         ck = load_checkpoint(run_dir)
     elif (run_dir / RRD).exists() or (run_dir / "checkpoint.pt").exists():
         raise UserError("holds a run already: pass --resume to continue it, or another --out", run_dir)
+    segmenting = bool(cfg.segment.segmenter) and cfg.panoptic.enabled
+    labeler = labeler_factory(cfg) if segmenting else None
     run_dir.mkdir(parents=True, exist_ok=True)
 
-    full = open_scene(scene_dir, cfg.reader)
-    total, intrinsics, categories = len(full), full.intrinsics, full.categories
-    has_gt, has_labels = full.has_poses, full.has_pseudo_labels
+    full = open_scene(scene_dir, cfg.reader, pseudo_labels=not segmenting)
+    total, intrinsics, stored = len(full), full.intrinsics, full.stored
+    categories = labeler.categories if segmenting else full.categories
+    has_gt, has_labels = full.has_poses, full.has_pseudo_labels or segmenting
     full.close()
     rows = ck["rows"] if ck else []
     offset = rows[-1][0] + 1 if rows else 0
@@ -138,7 +150,8 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
     if not cfg.panoptic.enabled:
         why = "panoptic lifting is off (--no-panoptic)"
     elif not has_labels:
-        why = f"the scene has no pseudo-labels ({scene_dir}/panoptic_pred/)"
+        why = (f"the scene has no pseudo-labels ({Path(scene_dir) / 'panoptic_pred'}/); "
+               f"--segment yolov5s-seg (or `panotaichi label`) makes them")
     else:
         lifter, why = lifter_factory(cfg, intrinsics, categories, core.gmap)
     if why:
@@ -166,6 +179,12 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
     clock = MapClock(stop) if not (cfg.pipeline.overlap or cfg.pipeline.sequential) else None
     stages = [TrackingStage(core, clock), MappingStage(core, clock),
               LiftingStage(lifter, cfg.pipeline.shed_lifting, cfg.pipeline.shed_max_run), record]
+    labels_out = None
+    if labeler is not None and lifter is not None:
+        from panotaichi.segment.output import label_writer
+
+        labels_out = label_writer(run_dir / "panoptic_pred", labeler, cfg.segment, force=False)
+        stages.insert(0, SegmentationStage(labeler, stored, labels_out))
     skipped0 = ck["skipped"] if ck else 0
     scene = None
 
@@ -188,7 +207,8 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
                    f"{' (' + why + ')' if why else ''}")
     try:
         if offset < total:
-            scene = open_scene(scene_dir, _slice_after(cfg, offset).reader)
+            scene = open_scene(scene_dir, _slice_after(cfg, offset).reader, pseudo_labels=not segmenting)
+            scene.keep_stored_color = labels_out is not None
             Runner(_offset_frames(scene, offset), stages, sequential=cfg.pipeline.sequential,
                    queue_size=cfg.pipeline.queue_size,
                    barrier=barrier, on_barrier=lambda f: checkpoint() if due(f) else None,
@@ -207,6 +227,8 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
         raise
     finally:
         bar.close()
+        if labels_out is not None:
+            labels_out.close()
         with _sigint_shield():
             metrics = _finish(run_dir, cfg, scene_dir, core, lifter, trajectory, record, recorder, mcap, categories,
                               checkpoint, status, time.perf_counter() - t0, offset,

@@ -1,7 +1,9 @@
-"""The stage objects of a run: tracking, mapping, lifting, recording. The runner schedules them.
+"""The stage objects of a run: segmentation, tracking, mapping, lifting, recording. The runner
+schedules them.
 
 Each stage reads what earlier stages put in `frame.extras` and adds its own:
 
+    segmentation  (with --segment) sets frame.pseudo_labels, writes RUN/panoptic_pred/
     tracking   extras["pose"] (4,4) c2w, extras["track"] TrackResult
     mapping    extras["map"] MapResult
     lifting    extras["lift"] the lifter's result, or nothing (geometry-only runs)
@@ -53,6 +55,25 @@ class MapClock:
         with self._cv:
             while self.last < index and not self.stop.is_set():
                 self._cv.wait(0.1)
+
+
+class SegmentationStage:
+    """Labels each frame with a segmenter (segment.labeler.FrameLabeler) so that lifting finds its
+    pseudo-labels, and writes the labels as `panotaichi label` would (writer: a PanopticWriter;
+    stored: the scene's io.registration.StoredColor). Runs first, so it overlaps the tracking and
+    mapping of earlier frames."""
+
+    name = "segmentation"
+
+    def __init__(self, labeler, stored, writer):
+        self.labeler = labeler
+        self.stored = stored
+        self.writer = writer
+
+    def process(self, frame: Frame) -> Frame:
+        labels = self.labeler.label(frame, self.stored)
+        self.writer.write(frame.name, labels.stored.ids, labels.stored.segments, image_id=frame.name)
+        return frame.with_(pseudo_labels=labels.frame, stored_color=None)
 
 
 class TrackingStage:
