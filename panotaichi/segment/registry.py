@@ -34,7 +34,7 @@ def _load_user(spec: str) -> Segmenter:
         obj = getattr(module, attr)
     except AttributeError:
         raise UserError(f"--segment {spec!r}: module {module_name} has no attribute {attr!r}") from None
-    if not isinstance(obj, Segmenter) and callable(obj):
+    if isinstance(obj, type) or (not isinstance(obj, Segmenter) and callable(obj)):
         try:
             obj = obj()
         except Exception as e:
