@@ -172,7 +172,7 @@ def test_label_bad_inputs_are_one_line(unlabelled, tmp_path, user_module, capsys
 def test_stream_segments_a_scene_without_labels(unlabelled, tmp_path, user_module, capsys):
     run_dir = tmp_path / "run"
     assert main(["stream", str(unlabelled), "--out", str(run_dir), "--segment", f"{user_module}:Halves",
-                 "--sequential", "--set", "panoptic.warmup_iterations=4", "--set", "panoptic.iterations=2", *FAST]) == 0
+                 "--set", "panoptic.warmup_iterations=4", "--set", "panoptic.iterations=2", *FAST]) == 0
     metrics = json.loads((run_dir / "metrics.json").read_text())
     assert metrics["panoptic"] is True and metrics["frames"] == 6
     assert metrics["seconds_per_frame"]["segmentation"] > 0
