@@ -37,7 +37,9 @@ def _frames_in(run_dir):
     return len(stamps)
 
 
-def test_sigint_to_subprocess_then_resume(scene, tmp_path):
+@pytest.mark.parametrize("sig, code, said", [(signal.SIGINT, 130, "interrupted"),
+                                             (signal.SIGTERM, 143, "terminated (SIGTERM)")])
+def test_signal_to_subprocess_then_resume(scene, tmp_path, sig, code, said):
     run_dir = tmp_path / "r"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.Popen([sys.executable, "-m", "panotaichi", "stream", str(scene), "--out", str(run_dir),
@@ -49,10 +51,10 @@ def test_sigint_to_subprocess_then_resume(scene, tmp_path):
             break
         time.sleep(0.05)
     assert proc.poll() is None, f"stream ended before the interrupt: {proc.stderr.read()[-2000:]}"
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130, err[-2000:]
-    assert "interrupted" in err and "--resume" in err
+    assert proc.returncode == code, err[-2000:]
+    assert said in err and "--resume" in err
     k = _frames_in(run_dir)
     assert 2 <= k < 14
     assert rerun_bindings.check_for_rrd_footer(str(run_dir / "recording.rrd"))

@@ -30,8 +30,9 @@ bag) and write the run folder:
 Tracking, mapping, panoptic lifting and recording run as threads joined by bounded queues
 (tracking of frame t+1 overlaps mapping of frame t). A failing stage or Ctrl-C stops every
 stage; the trajectory so far, a checkpoint and a complete .rrd are written before exiting
-(exit code 130 for Ctrl-C). Scenes without pseudo-labels (panoptic_pred/) run geometry only,
-unless --segment labels the frames as they stream (a segmentation stage before tracking).
+(exit code 130 for Ctrl-C, 143 for SIGTERM, which timeout, docker stop and SLURM send).
+Scenes without pseudo-labels (panoptic_pred/) run geometry only, unless --segment labels the
+frames as they stream (a segmentation stage before tracking).
 
 Configuration: defaults < the dataset preset (the detected layout) < --config FILE < --set and
 the options below. Every field is listed in a run's config.toml; those of the pipeline:
@@ -121,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
     from panotaichi import backend
     from panotaichi.pipeline import StageError
     from panotaichi.pipeline import run as run_pipeline
+    from panotaichi.pipeline.signals import Terminated, sigterm_as_interrupt
 
     # Warnings (skipped frames, ...) go to stderr as well as to the recording's event log.
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
@@ -132,18 +134,20 @@ def run(args: argparse.Namespace) -> int:
     print(f"panotaichi stream: {args.dataset} -> {run_dir} (Taichi on {info.arch}: {info.device}; "
           f"{'sequential' if cfg.pipeline.sequential else 'threaded'})", file=sys.stderr)
     try:
-        metrics = run_pipeline(args.dataset, cfg, run_dir, resume=bool(args.resume), evaluate=args.eval,
-                               progress=not args.no_progress)
+        with sigterm_as_interrupt():
+            metrics = run_pipeline(args.dataset, cfg, run_dir, resume=bool(args.resume), evaluate=args.eval,
+                                   progress=not args.no_progress)
     except StageError as e:
         if isinstance(e.error, UserError):
             raise e.error from None  # a user error raised inside a stage: one line, no traceback
         traceback.print_exception(e.error, file=sys.stderr)
         print(f"panotaichi stream: error: {e}\n  what was done so far is in {run_dir}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print(f"panotaichi stream: interrupted; what was done so far is in {run_dir} "
+    except KeyboardInterrupt as e:
+        what = "terminated (SIGTERM)" if isinstance(e, Terminated) else "interrupted"
+        print(f"panotaichi stream: {what}; what was done so far is in {run_dir} "
               f"(continue with --resume {run_dir})", file=sys.stderr)
-        return 130
+        return e.exit_code if isinstance(e, Terminated) else 130
     print(summary(run_dir, metrics))
     return 0
 

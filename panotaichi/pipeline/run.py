@@ -18,12 +18,10 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import threading
 import time
-from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
@@ -37,6 +35,7 @@ from panotaichi.io import open_scene
 from panotaichi.io.labels import PanopticWriter
 from panotaichi.pipeline.checkpoint import load_checkpoint, save_checkpoint
 from panotaichi.pipeline.runner import Runner, StageError, parse_fail_at
+from panotaichi.pipeline.signals import Terminated, shielded
 from panotaichi.pipeline.stages import (LiftingStage, MapClock, MappingStage, RecordingStage, SegmentationStage,
                                        TrackingStage, Trajectory, to_numpy)
 from panotaichi.record.mcap_writer import McapRecorder
@@ -89,19 +88,6 @@ def _merge_parts(run_dir: Path) -> None:
     else:
         _say(f"warning: could not merge the resumed recording parts ({p.stderr.strip()[-200:]}); "
              f"open them together: rerun {run_dir}/recording*.rrd")
-
-
-@contextmanager
-def _sigint_shield():
-    """A second Ctrl-C while the run folder is being finished is noted, not obeyed."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGINT, lambda *_: _say("finishing the run folder, one moment..."))
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
 
 
 def _slice_after(cfg: Config, done: int) -> Config:
@@ -217,9 +203,9 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
         status = "failed"
         recorder.event(str(e), "error")
         raise
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
         status = "interrupted"
-        recorder.event("interrupted (Ctrl-C)", "warning")
+        recorder.event(f"interrupted ({'SIGTERM' if isinstance(e, Terminated) else 'Ctrl-C'})", "warning")
         raise
     except BaseException as e:  # e.g. the scene became unreadable before the stages started
         status = "failed"
@@ -229,7 +215,7 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
         bar.close()
         if labels_out is not None:
             labels_out.close()
-        with _sigint_shield():
+        with shielded():
             metrics = _finish(run_dir, cfg, scene_dir, core, lifter, trajectory, record, recorder, mcap, categories,
                               checkpoint, status, time.perf_counter() - t0, offset,
                               evaluate and status == "complete", progress)

@@ -234,17 +234,17 @@ class Runner:
                                                 name=st.name, daemon=True))
         for t in threads:
             t.start()
-        interrupted = False
+        interrupted: KeyboardInterrupt | None = None
         for t in threads:
             while t.is_alive():
                 try:
                     t.join(_POLL_S)
-                except KeyboardInterrupt:
+                except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM (signals.Terminated)
                     # Stop at the next queue operation; the threads finish the item in hand.
-                    interrupted = True
+                    interrupted = interrupted or e
                     self.stop.set()
-        if interrupted:
-            raise KeyboardInterrupt
+        if interrupted is not None:
+            raise interrupted
         if self._error is not None:
             raise self._error
 
