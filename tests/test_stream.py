@@ -163,3 +163,18 @@ def test_options_map_to_config(scene, tmp_path):
     assert cfg.record.connect == "127.0.0.1:9876" and cfg.record.mcap == "x.mcap" and cfg.eval.eval_every == 3
     assert cfg.reader.size == "32x24" and cfg.pipeline.queue_size == 5
     assert cfg.mapping.iterations == PRESETS["replica"]["mapping"]["iterations"]  # the detected layout's preset
+
+
+def test_resume_of_a_run_killed_before_its_first_checkpoint_starts_over(scene, tmp_path, capsys):
+    run_dir = tmp_path / "r"
+    assert main(["stream", str(scene), "--out", str(run_dir), "--max-frames", "3", "--no-panoptic", *FAST]) == 0
+    # What a SIGKILL before the first checkpoint leaves: the config, a cut recording, no checkpoint.
+    (run_dir / "checkpoint.pt").unlink()
+    rrd = run_dir / "recording.rrd"
+    rrd.write_bytes(rrd.read_bytes()[: rrd.stat().st_size // 2])
+    assert main(["stream", str(scene), "--out", str(run_dir), *FAST]) == 2
+    assert "pass --resume" in capsys.readouterr().err
+    assert main(["stream", str(scene), "--resume", str(run_dir), "--max-frames", "4", *FAST]) == 0
+    assert "starting it over from frame 0" in capsys.readouterr().err
+    assert _frames_in(run_dir) == 4 and (run_dir / "checkpoint.pt").is_file()
+    assert rerun_bindings.check_for_rrd_footer(str(rrd)) and sorted(RrdContents(rrd).poses()) == list(range(4))

@@ -90,6 +90,16 @@ def _merge_parts(run_dir: Path) -> None:
              f"open them together: rerun {run_dir}/recording*.rrd")
 
 
+def _resume_point(run_dir: Path) -> dict | None:
+    """The checkpoint to continue from; None for a run killed before it wrote one, which then
+    starts over in its folder (its partial recording is dropped: every frame is redone)."""
+    if not (run_dir / "checkpoint.pt").exists() and (run_dir / "config.toml").is_file():
+        _say(f"{run_dir}: the run stopped before its first checkpoint; starting it over from frame 0")
+        (run_dir / RRD).unlink(missing_ok=True)
+        return None
+    return load_checkpoint(run_dir)
+
+
 def _slice_after(cfg: Config, done: int) -> Config:
     """The reader options that start after the first `done` frames of the sliced sequence."""
     r = cfg.reader
@@ -116,7 +126,7 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
     fail_at = parse_fail_at(cfg.pipeline.fail_at)
     ck = None
     if resume:
-        ck = load_checkpoint(run_dir)
+        ck = _resume_point(run_dir)
     elif (run_dir / RRD).exists() or (run_dir / "checkpoint.pt").exists():
         raise UserError("holds a run already: pass --resume to continue it, or another --out", run_dir)
     segmenting = bool(cfg.segment.segmenter) and cfg.panoptic.enabled
