@@ -137,3 +137,34 @@ def test_bad_cam_params(replica):
     (replica / "cam_params.json").write_text(json.dumps({"camera": {"w": 32}}))
     with pytest.raises(InputError, match=r"cam_params.json: expected"):
         open_scene(replica)
+
+
+@pytest.mark.parametrize("change, match", [
+    ({"fx": 0.0}, r"positive focal lengths \(fx=0,"),
+    ({"fy": -500.0}, r"positive focal lengths \(fx=\S+, fy=-500"),
+    ({"scale": 0}, "depth scale must be a positive number"),
+])
+def test_cam_params_that_cannot_project(replica, change, match):
+    path = replica / "cam_params.json"
+    cam = json.loads(path.read_text())
+    cam["camera"].update(change)
+    path.write_text(json.dumps(cam))
+    with pytest.raises(InputError, match=match) as e:
+        open_scene(replica)
+    assert str(e.value).startswith(str(path))
+
+
+def test_seven_scenes_intrinsics_with_zero_focal_length(seven):
+    (seven / "camera-intrinsics.txt").write_text("0 0 16\n0 40 12\n0 0 1\n")
+    with pytest.raises(InputError, match=r"camera-intrinsics.txt: the camera needs finite, positive focal"):
+        open_scene(seven)
+
+
+@pytest.mark.parametrize("opts, match", [({"size": "1x1"}, "at least 8 pixels a side"),
+                                         ({"scale": 0.01}, "gives 0x0 frames")])
+def test_frames_too_small(replica, opts, match):
+    from panotaichi.config import ReaderConfig
+    from panotaichi.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=match):
+        open_scene(replica, ReaderConfig(**opts))

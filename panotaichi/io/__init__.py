@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from panotaichi.config import ReaderConfig
 from panotaichi.errors import ConfigError, InputError
 from panotaichi.io.layouts import FILE_LAYOUTS, ReplicaSource, SevenScenesSource, Source
@@ -72,6 +74,15 @@ def _source(path: Path, layout: str, cfg: ReaderConfig) -> Source:
     return FILE_LAYOUTS[layout](path)
 
 
+def _check_camera(src: Source) -> None:
+    """Intrinsics that project: finite, with positive focal lengths."""
+    K = src.intrinsics
+    if not (np.all(np.isfinite([K.fx, K.fy, K.cx, K.cy])) and K.fx > 0 and K.fy > 0):
+        where = src.details.get("camera")
+        raise InputError(f"the camera needs finite, positive focal lengths (fx={K.fx:g}, fy={K.fy:g}, "
+                         f"cx={K.cx:g}, cy={K.cy:g})", where if where and Path(where).exists() else src.root)
+
+
 def open_scene(path: str | Path, cfg: ReaderConfig | None = None, pseudo_labels: bool = True) -> Scene:
     """Open the scene at `path` (folder or .mcap) with the reader options of `cfg`; pseudo_labels
     False leaves its panoptic_pred/ unread (when a segmenter makes the labels instead)."""
@@ -84,6 +95,7 @@ def open_scene(path: str | Path, cfg: ReaderConfig | None = None, pseudo_labels:
     layout = detect_layout(p) if cfg.format in ("auto", "") else cfg.format
     src = _source(p, layout, cfg)
     try:
+        _check_camera(src)
         if not src.entries:
             raise InputError(f"{layout} scene has no frames", p)
         return Scene(src, cfg, pseudo_labels=pseudo_labels)

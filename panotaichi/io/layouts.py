@@ -146,6 +146,8 @@ class ReplicaSource(Source):
                 except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
                     raise InputError(f"expected {{\"camera\": {{\"w\",\"h\",\"fx\",\"fy\",\"cx\",\"cy\"}}}} "
                                      f"({type(e).__name__}: {e})", path) from None
+                if not (np.isfinite(scale) and scale > 0):
+                    raise InputError(f"depth scale must be a positive number of units per metre, got {scale:g}", path)
                 w, h = _image_size(first)
                 if (w, h) != (K.width, K.height):
                     raise InputError(f"camera is {K.width}x{K.height} but {first.name} is {w}x{h}", path)

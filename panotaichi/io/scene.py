@@ -19,6 +19,7 @@ log = logging.getLogger(__name__)
 
 PRED_DIR = "panoptic_pred"
 GT_DIR = "panoptic_gt"
+MIN_SIDE = 8  # pixels: a smaller frame leaves the tracker too few to align
 
 
 def output_size(native: Intrinsics, cfg: ReaderConfig) -> tuple[int, int]:
@@ -31,12 +32,18 @@ def output_size(native: Intrinsics, cfg: ReaderConfig) -> tuple[int, int]:
             width = height = 0
         if not sep or width <= 0 or height <= 0:
             raise ConfigError(f"--size {cfg.size!r}: expected WxH with positive integers, e.g. 320x240")
+        if min(width, height) < MIN_SIDE:
+            raise ConfigError(f"--size {cfg.size!r}: frames need at least {MIN_SIDE} pixels a side")
         return width, height
     if cfg.scale <= 0:
         raise ConfigError(f"--scale {cfg.scale}: must be positive")
     if cfg.scale == 1.0:
         return native.width, native.height
-    return max(1, round(native.width * cfg.scale)), max(1, round(native.height * cfg.scale))
+    size = round(native.width * cfg.scale), round(native.height * cfg.scale)
+    if min(size) < MIN_SIDE:
+        raise ConfigError(f"--scale {cfg.scale:g}: gives {size[0]}x{size[1]} frames; they need at least "
+                          f"{MIN_SIDE} pixels a side")
+    return size
 
 
 class Scene:

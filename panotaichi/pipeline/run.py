@@ -131,13 +131,12 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
         raise UserError("holds a run already: pass --resume to continue it, or another --out", run_dir)
     segmenting = bool(cfg.segment.segmenter) and cfg.panoptic.enabled
     labeler = labeler_factory(cfg) if segmenting else None
-    run_dir.mkdir(parents=True, exist_ok=True)
-
     full = open_scene(scene_dir, cfg.reader, pseudo_labels=not segmenting)
     total, intrinsics, stored = len(full), full.intrinsics, full.stored
     categories = labeler.categories if segmenting else full.categories
     has_gt, has_labels = full.has_poses, full.has_pseudo_labels or segmenting
     full.close()
+    run_dir.mkdir(parents=True, exist_ok=True)
     rows = ck["rows"] if ck else []
     offset = rows[-1][0] + 1 if rows else 0
 
