@@ -15,6 +15,7 @@ from concurrent.futures import Future
 from dataclasses import dataclass
 
 from panotaichi import affinity
+from panotaichi.errors import UserError
 
 ARCHES = ("auto", "cpu", "cuda", "vulkan")
 
@@ -97,7 +98,8 @@ def _ti_init(arch: str, threads: int, offline_cache: bool, debug: bool,
     got = ti.lang.impl.current_cfg().arch
     name = {ti.x64: "cpu", ti.arm64: "cpu", ti.cuda: "cuda", ti.vulkan: "vulkan"}.get(got, str(got))
     if arch not in ("auto", name):
-        raise RuntimeError(f"Taichi could not start on arch={arch} (got {name})")
+        raise UserError(f"--arch {arch}: Taichi found no {arch} device on this machine (it would run on {name}); "
+                        f"use --arch auto or --arch cpu")
     pinned = (name == "cpu" and pin_workers
               and affinity.pin_workers(affinity.thread_ids() - existing, threads))
     device = f"{os.cpu_count()} CPU threads" if name == "cpu" else name

@@ -178,3 +178,17 @@ def test_resume_of_a_run_killed_before_its_first_checkpoint_starts_over(scene, t
     assert "starting it over from frame 0" in capsys.readouterr().err
     assert _frames_in(run_dir) == 4 and (run_dir / "checkpoint.pt").is_file()
     assert rerun_bindings.check_for_rrd_footer(str(rrd)) and sorted(RrdContents(rrd).poses()) == list(range(4))
+
+
+def test_arch_without_such_a_device_is_one_line(scene, tmp_path):
+    from taichi.lang.misc import is_arch_supported
+    import taichi as ti
+
+    if is_arch_supported(ti.cuda):
+        pytest.skip("this machine has a CUDA device")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.run([sys.executable, "-m", "panotaichi", "stream", str(scene), "--out", str(tmp_path / "r"),
+                        "--arch", "cuda", "--no-progress"], capture_output=True, text=True, env=env, timeout=120)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert p.stderr.strip().splitlines()[-1] == ("panotaichi stream: error: --arch cuda: Taichi found no cuda device "
+                                                 "on this machine (it would run on cpu); use --arch auto or --arch cpu")
