@@ -192,3 +192,16 @@ def test_arch_without_such_a_device_is_one_line(scene, tmp_path):
     assert p.returncode == 2 and "Traceback" not in p.stderr
     assert p.stderr.strip().splitlines()[-1] == ("panotaichi stream: error: --arch cuda: Taichi found no cuda device "
                                                  "on this machine (it would run on cpu); use --arch auto or --arch cpu")
+
+
+def test_unwritable_outputs_are_one_line_errors(scene, tmp_path, capsys):
+    a_file = tmp_path / "taken"
+    a_file.write_text("x")
+    for args, said in ((["--out", str(a_file)], "is a file, not a run folder"),
+                       (["--out", "/proc/panotaichi/run"], "cannot create the run folder"),
+                       (["--out", str(tmp_path / "r"), "--mcap", "/proc/panotaichi.mcap"], "--mcap: cannot write here"),
+                       (["--out", str(tmp_path / "r"), "--mcap", str(tmp_path)], "--mcap: is a folder")):
+        assert main(["stream", str(scene), *args, *FAST]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert said in err[-1] and err[-1].startswith("panotaichi stream: error:")
+    assert not (tmp_path / "r").exists()

@@ -90,6 +90,30 @@ def _merge_parts(run_dir: Path) -> None:
              f"open them together: rerun {run_dir}/recording*.rrd")
 
 
+def _check_writable(path: Path, what: str) -> None:
+    """UserError unless a file can be created at `path` (its folder exists and takes writes)."""
+    folder = path.parent if str(path.parent) else Path(".")
+    probe = folder / f".{path.name}.write-test"
+    try:
+        if path.is_dir():
+            raise UserError(f"{what}: is a folder, not a file", path)
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise UserError(f"{what}: cannot write here ({e.strerror or e})", path) from None
+
+
+def _make_run_dir(run_dir: Path) -> None:
+    """Create the run folder; UserError (one line) when it cannot be made or written."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise UserError("is a file, not a run folder: pass another --out", run_dir)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"cannot create the run folder ({e.strerror or e})", run_dir) from None
+    _check_writable(run_dir / "config.toml", "the run folder")
+
+
 def _resume_point(run_dir: Path) -> dict | None:
     """The checkpoint to continue from; None for a run killed before it wrote one, which then
     starts over in its folder (its partial recording is dropped: every frame is redone)."""
@@ -136,7 +160,9 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
     categories = labeler.categories if segmenting else full.categories
     has_gt, has_labels = full.has_poses, full.has_pseudo_labels or segmenting
     full.close()
-    run_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.record.mcap:
+        _check_writable(Path(cfg.record.mcap), "--mcap")
+    _make_run_dir(run_dir)
     rows = ck["rows"] if ck else []
     offset = rows[-1][0] + 1 if rows else 0
 
