@@ -4,6 +4,7 @@ the MCAP and the evaluation, on a tiny synthetic scene with few iterations."""
 from __future__ import annotations
 
 import json
+import shutil
 import os
 import signal
 import subprocess
@@ -205,3 +206,21 @@ def test_unwritable_outputs_are_one_line_errors(scene, tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert said in err[-1] and err[-1].startswith("panotaichi stream: error:")
     assert not (tmp_path / "r").exists()
+
+
+def test_resume_or_eval_with_another_scene_is_caught(scene, tmp_path, capsys, caplog):
+    other = tiny_scene(tmp_path / "other", frames=14, size="40x30", seed=3)  # same names and camera
+    run_dir = tmp_path / "r"
+    assert main(["stream", str(scene), "--out", str(run_dir), "--max-frames", "3", "--no-panoptic", *FAST]) == 0
+    record = json.loads((run_dir / "scene.json").read_text())
+    assert record["layout"] == "replica" and record["frames"] == 14 and record["path"] == str(scene.resolve())
+    capsys.readouterr()
+    assert main(["stream", str(other), "--resume", str(run_dir), *FAST]) == 2
+    err = capsys.readouterr().err
+    assert "--resume: this run was made on" in err and "first_depth_sha1" in err
+    assert _frames_in(run_dir) == 3  # nothing appended
+    copy = tmp_path / "copy"
+    shutil.copytree(scene, copy)  # the same scene elsewhere is the same scene
+    assert main(["eval", str(run_dir), str(copy)]) == 0 and "different scenes" not in caplog.text
+    assert main(["eval", str(run_dir), str(other)]) == 0
+    assert "its scores compare two different scenes" in caplog.text

@@ -25,6 +25,8 @@ bag) and write the run folder:
   RUN/panoptic/       the final map's panoptic labels at the same frames (COCO panoptic)
   RUN/metrics.json    seconds per stage and frame, frames/s, Gaussians (+ scores with --eval)
   RUN/config.toml     the full configuration, reusable with --config
+  RUN/scene.json      which scene the run was made on (--resume and eval check it)
+  RUN/panoptic_pred/  with --segment: the segmenter's 2D labels (as `panotaichi label` writes)
   RUN/checkpoint.pt   map + lifter state for --resume
 
 Tracking, mapping, panoptic lifting and recording run as threads joined by bounded queues

@@ -28,6 +28,7 @@ a size; outputs of another size are an error.
 
 from __future__ import annotations
 
+import logging
 import math
 import sys
 from dataclasses import replace
@@ -44,7 +45,10 @@ from panotaichi.geometry import read_tum_trajectory
 from panotaichi.io import open_scene
 from panotaichi.io.images import read_color, read_depth_png
 from panotaichi.io.labels import PanopticFolder
+from panotaichi.io.scene_record import mismatch, read_record, scene_record
 from panotaichi.types import Frame, PanopticLabels
+
+log = logging.getLogger(__name__)
 
 TRAJECTORY = "trajectory.txt"
 PANOPTIC_DIR = "panoptic"
@@ -187,6 +191,9 @@ def evaluate_run(run_dir: str | Path, scene_dir: str | Path, cfg_reader: ReaderC
     size = _first_output_size(run_dir, labels)
     out: dict = {}
     with open_scene(scene_dir, _scene_reader_cfg(cfg_reader, size)) as scene:
+        why = mismatch(read_record(run_dir), scene_record(scene, scene_dir, None))
+        if why:
+            log.warning("%s was %s: its scores compare two different scenes", run_dir, why)
         scores = _LabelScores(scene.intrinsics.K, cfg, scene.has_poses) if labels is not None else None
         psnr, ssim, dl1 = M.MeanAccumulator(), M.MeanAccumulator(), M.MeanAccumulator()
         stamps, poses, scored = [], [], 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import logging
 
 import numpy as np
@@ -153,6 +154,17 @@ class Scene:
         finally:
             pf.close()
             self._open.discard(pf)
+
+    def identity(self) -> dict:
+        """What tells this scene from another whatever the slicing and size (a run keeps it in
+        scene.json): layout, camera, the frame names and the first frame's depth, hashed."""
+        names = [e.name for e in self._src.entries]
+        K = self.native_intrinsics
+        _, depth, _ = self._src.load(self._src.entries[0])
+        return {"layout": self.layout, "frames": len(names), "first": names[0], "last": names[-1],
+                "names_sha1": hashlib.sha1("\n".join(names).encode()).hexdigest()[:16],
+                "first_depth_sha1": hashlib.sha1(np.ascontiguousarray(depth).tobytes()).hexdigest()[:16],
+                "camera": [round(float(v), 3) for v in (K.fx, K.fy, K.cx, K.cy)], "size": [K.width, K.height]}
 
     def depth_range(self, samples: int = 5) -> tuple[float, float] | None:
         """(min, max) valid depth in metres over `samples` frames spread over the sequence; None if all

@@ -1,6 +1,7 @@
 """One SLAM run over a scene into a run folder (FORMATS.md): the only driver of the stages.
 
     RUN/config.toml      the full configuration of the run
+    RUN/scene.json       which scene it was made on (io/scene_record.py; --resume and eval check it)
     RUN/recording.rrd    the Rerun recording (valid on a normal end, Ctrl-C and a stage failure)
     RUN/trajectory.txt   TUM poses of the frames done, rewritten after every frame
     RUN/checkpoint.pt    core + lifter state, every `pipeline.checkpoint_every` frames and at exit
@@ -35,6 +36,7 @@ from panotaichi.io import open_scene
 from panotaichi.io.labels import PanopticWriter
 from panotaichi.pipeline.checkpoint import load_checkpoint, save_checkpoint
 from panotaichi.pipeline.runner import Runner, StageError, parse_fail_at
+from panotaichi.io.scene_record import check_resume, scene_record, write_record
 from panotaichi.pipeline.signals import Terminated, shielded
 from panotaichi.pipeline.stages import (LiftingStage, MapClock, MappingStage, RecordingStage, SegmentationStage,
                                        TrackingStage, Trajectory, to_numpy)
@@ -159,7 +161,10 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
     total, intrinsics, stored = len(full), full.intrinsics, full.stored
     categories = labeler.categories if segmenting else full.categories
     has_gt, has_labels = full.has_poses, full.has_pseudo_labels or segmenting
+    record_of_scene = scene_record(full, scene_dir, categories)
     full.close()
+    if ck is not None:
+        check_resume(run_dir, record_of_scene)
     if cfg.record.mcap:
         _check_writable(Path(cfg.record.mcap), "--mcap")
     _make_run_dir(run_dir)
@@ -182,6 +187,7 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
         if lifter is not None and ck["lifter"] is not None:
             lifter.load_state_dict(ck["lifter"])
     save_config(cfg, run_dir / "config.toml")
+    write_record(run_dir, record_of_scene)
 
     if resume and (run_dir / RRD).exists():
         k = len(list(run_dir.glob("recording.part*.rrd")))
