@@ -21,3 +21,9 @@ class InputError(UserError):
 
 class ConfigError(UserError):
     """A configuration file or option is invalid."""
+
+
+class OutputError(UserError):
+    """An output could not be written (a full disk, a folder gone): the run itself may have worked."""
+
+    exit_code = 1

@@ -224,3 +224,30 @@ def test_resume_or_eval_with_another_scene_is_caught(scene, tmp_path, capsys, ca
     assert main(["eval", str(run_dir), str(copy)]) == 0 and "different scenes" not in caplog.text
     assert main(["eval", str(run_dir), str(other)]) == 0
     assert "its scores compare two different scenes" in caplog.text
+
+
+@pytest.fixture
+def tiny_disk(tmp_path):
+    """A 400 kB file system (tmpfs; needs root, as CI has)."""
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=400k", "tmpfs", str(mnt)], capture_output=True).returncode:
+        pytest.skip("cannot mount a small tmpfs here (not root?)")
+    yield mnt
+    subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+@pytest.mark.parametrize("frames", [2, 10])
+def test_full_disk_is_reported_not_hidden(scene, tiny_disk, capsys, frames):
+    """2 frames fill the disk while the run folder is finished, 10 while frames are recorded."""
+    run_dir = tiny_disk / "run"
+    rc = main(["stream", str(scene), "--out", str(run_dir), "--max-frames", str(frames), "--size", "160x120",
+               "--no-panoptic", *FAST])
+    err = capsys.readouterr().err
+    assert rc == 1, err[-2000:]
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("panotaichi stream: error:") and "the disk is full" in last and "--resume" in last
+    assert "is complete" not in err
+    assert not list(run_dir.glob("*.tmp")) and not list(run_dir.glob("*/*.tmp"))
+    if (run_dir / "metrics.json").exists():  # written whole or not at all
+        json.loads((run_dir / "metrics.json").read_text())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
 import sys
 import time
@@ -142,6 +143,10 @@ def run(args: argparse.Namespace) -> int:
     except StageError as e:
         if isinstance(e.error, UserError):
             raise e.error from None  # a user error raised inside a stage: one line, no traceback
+        if isinstance(e.error, OSError) and e.error.errno == errno.ENOSPC:
+            print(f"panotaichi stream: error: the disk is full ({e}); what was done so far is in {run_dir} "
+                  f"(free some space, then --resume {run_dir})", file=sys.stderr)
+            return 1
         traceback.print_exception(e.error, file=sys.stderr)
         print(f"panotaichi stream: error: {e}\n  what was done so far is in {run_dir}", file=sys.stderr)
         return 1

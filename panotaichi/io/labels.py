@@ -7,12 +7,12 @@ one. Both are used for pseudo-labels, ground truth and a run's rendered `panopti
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from panotaichi.atomic import write_bytes
 from panotaichi.errors import InputError
 from panotaichi.types import Category, PanopticLabels, Segment
 
@@ -97,12 +97,6 @@ class PanopticFolder:
         return PanopticLabels(ids=ids, segments=segments, categories=self.categories)
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def read_written(folder: str | Path) -> tuple[dict, list[dict]]:
     """What an earlier PanopticWriter left in `folder`: panoptic.json's `info` and the annotations
     whose PNG exists ({} and [] for a folder without one); InputError when the JSON is unreadable."""
@@ -169,7 +163,7 @@ class PanopticWriter:
                 "annotations": self._annotations}
         if self.info:
             data = {"info": self.info, **data}
-        _write_atomic(self.folder / JSON_NAME, json.dumps(data).encode())
+        write_bytes(self.folder / JSON_NAME, json.dumps(data).encode())
 
     def close(self) -> None:
         self.flush()

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from panotaichi.atomic import replacing
 from panotaichi.errors import InputError
 
 SH_C0 = 0.28209479177387814
@@ -43,12 +44,9 @@ def save_ply(gmap, path) -> None:
         table[k] = cols[k].numpy()
     header = "ply\nformat binary_little_endian 1.0\ncomment panotaichi Gaussian map\n"
     header += f"element vertex {n}\n" + "".join(f"property float {k}\n" for k in names) + "end_header\n"
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
+    with replacing(path) as tmp, open(tmp, "wb") as f:
         f.write(header.encode("ascii"))
         f.write(table.tobytes())
-    tmp.replace(path)  # a crash mid-write leaves the previous map.ply intact
 
 
 def _read_table(path: Path) -> np.ndarray:

@@ -5,11 +5,11 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import torch
 
+from panotaichi.atomic import replacing
 from panotaichi.errors import InputError
 
 NAME = "checkpoint.pt"
@@ -27,9 +27,8 @@ def save_checkpoint(run_dir: Path, core, lifter, rows: list, recording_id: str, 
         "recording_id": recording_id,
         "skipped": int(skipped),
     }
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(data, tmp)
-    os.replace(tmp, path)
+    with replacing(path) as tmp:
+        torch.save(data, tmp)
     return path
 
 

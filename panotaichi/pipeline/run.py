@@ -17,8 +17,10 @@ the trajectory; the previous recording is kept as `recording.partK.rrd` and merg
 
 from __future__ import annotations
 
+import errno
 import json
 import os
+import shutil
 import subprocess
 import sys
 import threading
@@ -30,7 +32,8 @@ import numpy as np
 from tqdm import tqdm
 
 from panotaichi.config import Config, save_config
-from panotaichi.errors import UserError
+from panotaichi.atomic import write_bytes
+from panotaichi.errors import OutputError, UserError
 from panotaichi.eval.report import write_render
 from panotaichi.io import open_scene
 from panotaichi.io.labels import PanopticWriter
@@ -41,7 +44,7 @@ from panotaichi.pipeline.signals import Terminated, shielded
 from panotaichi.pipeline.stages import (LiftingStage, MapClock, MappingStage, RecordingStage, SegmentationStage,
                                        TrackingStage, Trajectory, to_numpy)
 from panotaichi.record.mcap_writer import McapRecorder
-from panotaichi.record.readback import rerun_cli
+from panotaichi.record.readback import has_footer, rerun_cli
 from panotaichi.record.rerun_recorder import RerunRecorder
 
 RRD = "recording.rrd"
@@ -255,24 +258,39 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
     finally:
         bar.close()
         if labels_out is not None:
-            labels_out.close()
+            try:
+                labels_out.close()
+            except OSError as e:  # panoptic.json keeps the frames of its last flush
+                _say(f"warning: could not write {labels_out.folder}: {e}")
         with shielded():
             metrics = _finish(run_dir, cfg, scene_dir, core, lifter, trajectory, record, recorder, mcap, categories,
                               checkpoint, status, time.perf_counter() - t0, offset,
                               evaluate and status == "complete", progress)
         if scene is not None:
             scene.close()
+    if metrics.get("write_failures"):
+        full = "the disk is full: " if metrics["disk_full"] else ""
+        raise OutputError(f"{full}could not write {', '.join(metrics['write_failures'])}; the run folder is "
+                          f"incomplete (free some space, then --resume {run_dir})", run_dir)
     return metrics
 
 
 def _finish(run_dir, cfg, scene_dir, core, lifter, trajectory, record, recorder, mcap, categories, checkpoint,
             status, seconds, offset, evaluate, progress) -> dict:
-    """Everything that must reach the disk however the run ended; each step on its own."""
+    """Everything that must reach the disk however the run ended; each step on its own. What
+    could not be written is listed in metrics["write_failures"]."""
+    failed: list[str] = []
+    disk_full = False
+
     def attempt(what, fn):
+        nonlocal disk_full
         try:
             fn()
         except Exception as e:  # one failed output must not cost the others
             _say(f"warning: could not write {what}: {type(e).__name__}: {e}")
+            failed.append(what)
+            # torch reports a full disk as a bare position mismatch: ask the file system too.
+            disk_full = disk_full or getattr(e, "errno", None) == errno.ENOSPC or _low_on_space(run_dir)
 
     done = len(trajectory.rows) - offset
     attempt("the checkpoint", checkpoint)
@@ -301,15 +319,28 @@ def _finish(run_dir, cfg, scene_dir, core, lifter, trajectory, record, recorder,
 
             metrics["eval"] = json_ready(evaluate_run(run_dir, scene_dir, cfg.reader, cfg.eval, progress=progress))
         attempt("the evaluation", score)
-    attempt("metrics.json", lambda: (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n"))
+    attempt("metrics.json", lambda: write_bytes(run_dir / "metrics.json", (json.dumps(metrics, indent=2) + "\n").encode()))
     recorder.event(f"run {status}: {len(trajectory.rows)} frames, {metrics['gaussians']} Gaussians")
     recorder.close()
+    complete = has_footer(recorder.path)
     if recorder.warning:
-        _say(f"warning: {recorder.warning} (the file {recorder.path} is complete)")
+        _say(f"warning: {recorder.warning}" + (f" (the file {recorder.path} is complete)" if complete else ""))
+    if not complete:
+        failed.append(f"{RRD} (cut short)")
     if mcap is not None:
-        mcap.close()
+        attempt("the MCAP", mcap.close)
     _merge_parts(run_dir)
+    if failed:
+        metrics["write_failures"] = failed
+        metrics["disk_full"] = disk_full or _low_on_space(run_dir)
     return metrics
+
+
+def _low_on_space(folder: Path, margin: int = 16 << 20) -> bool:
+    try:
+        return shutil.disk_usage(folder).free < margin
+    except OSError:
+        return False
 
 
 def _final_outputs(run_dir, cfg, core, lifter, trajectory, categories, progress) -> None:

@@ -15,13 +15,13 @@ Rerun is per thread, so only the recording stage logs.
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
+from panotaichi.atomic import replacing
 from panotaichi.eval.metrics import ate_rmse, depth_l1, psnr
 from panotaichi.geometry import write_tum_trajectory
 from panotaichi.record.rerun_recorder import FrameLog, RerunRecorder
@@ -161,9 +161,8 @@ class Trajectory:
         self.write()
 
     def write(self) -> None:
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        write_tum_trajectory(tmp, [r[2] for r in self.rows], [r[3] for r in self.rows])
-        os.replace(tmp, self.path)
+        with replacing(self.path) as tmp:
+            write_tum_trajectory(tmp, [r[2] for r in self.rows], [r[3] for r in self.rows])
 
     def positions(self) -> np.ndarray:
         return np.array([r[3][:3, 3] for r in self.rows]).reshape(-1, 3)

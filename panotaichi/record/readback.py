@@ -70,6 +70,16 @@ def rerun_cli() -> list[str]:
     return [str(exe)] if exe.exists() else [sys.executable, "-m", "rerun"]
 
 
+def has_footer(path: str | Path) -> bool:
+    """Whether the .rrd was finished (its footer written), i.e. not cut short."""
+    import rerun_bindings
+
+    try:
+        return bool(rerun_bindings.check_for_rrd_footer(str(path)))
+    except Exception:  # unreadable or not an .rrd at all: not a finished recording
+        return False
+
+
 def verify_rrd(path: str | Path) -> tuple[bool, str]:
     """`rerun rrd verify PATH`: (ok, output)."""
     p = subprocess.run([*rerun_cli(), "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)

@@ -216,7 +216,7 @@ class RerunRecorder:
         logging.getLogger("panotaichi").removeHandler(self._handler)
         try:
             self.rec.flush(timeout_sec=30.0)
-        except RuntimeError as e:  # a viewer sink (--connect / --spawn) that could not be reached
-            self.warning = f"the viewer did not get the whole recording: {e}"
+        except RuntimeError as e:  # a viewer (--connect / --spawn) out of reach, or the file sink failed
+            self.warning = f"not everything logged reached its sinks: {e}"
         finally:
             self.rec.disconnect()  # ends the file sink: writes the footer
