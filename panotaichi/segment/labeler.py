@@ -13,10 +13,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from panotaichi.io.registration import StoredColor
+from panotaichi.segment import stuff
 from panotaichi.segment.base import Segmenter, category_color, check_labels
+from panotaichi.segment.stuff import STUFF_NAMES
 from panotaichi.types import Category, Frame, PanopticLabels, Segment
-
-STUFF_NAMES = ("wall", "floor", "ceiling")
 
 
 @dataclass
@@ -62,12 +62,10 @@ class FrameLabeler:
         return FrameLabels(stored=labels, frame=replace(labels, ids=ids))
 
     def _add_stuff(self, labels: PanopticLabels, depth: np.ndarray, K) -> PanopticLabels:
-        from panotaichi.segment.stuff import geometric_stuff  # Open3D loads only when stuff is on
-
         ids = labels.ids.copy()
         segments = dict(labels.segments)
         next_id = max(segments, default=0) + 1
-        for name, mask in geometric_stuff(depth, K).items():
+        for name, mask in stuff.geometric_stuff(depth, K).items():
             free = mask & (ids == 0)
             if name in self._stuff_ids and free.any():
                 ids[free] = next_id
