@@ -83,3 +83,18 @@ def test_label_command_reproduces_the_shipped_labels_on_100_frames(kitchen, tmp_
     res = pq_against_shipped(PanopticFolder(kitchen / "panoptic_pred"), names, {n: mine.load(n) for n in names})
     print(f"PQ against the shipped labels, frames 0-99: {res['pq']:.2f} (SQ {res['sq']:.2f}, RQ {res['rq']:.2f})")
     assert res["pq"] >= 95.0, res
+
+
+def test_loading_a_model_leaves_the_process_as_it_was(tmp_path):
+    """The wheel's utils replace cv2.imwrite, OpenCV's threads and print options on import."""
+    import os
+    import sys
+
+    from panotaichi.segment.yolo import load_network
+
+    before = (cv2.imwrite, cv2.imread, cv2.getNumThreads(), np.get_printoptions(), os.environ.get("OMP_NUM_THREADS"))
+    load_network("yolov5s-seg.pt")
+    after = (cv2.imwrite, cv2.imread, cv2.getNumThreads(), np.get_printoptions(), os.environ.get("OMP_NUM_THREADS"))
+    assert after == before
+    assert cv2.imwrite(str(tmp_path / "a.jpg"), np.zeros((4, 4, 3), np.uint8), [cv2.IMWRITE_JPEG_QUALITY, 90])
+    assert not {"utils", "utils.general", "models"} & set(sys.modules)

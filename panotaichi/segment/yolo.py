@@ -13,6 +13,7 @@ import importlib
 import importlib.util
 import io
 import logging
+import os
 import pickle
 import sys
 import types
@@ -44,6 +45,32 @@ def _torchvision_stand_in() -> dict[str, types.ModuleType]:
     return {"torchvision": tv, **{f"torchvision.{k}": m for k, m in parts.items()}}
 
 
+def _process_settings():
+    """The process-wide settings the wheel's utils change on import (cv2's imread / imwrite /
+    imshow replaced, OpenCV's threads, print options, thread variables); returns their restorer."""
+    import torch
+    from torch._tensor_str import PRINT_OPTS
+
+    funcs = {k: getattr(cv2, k) for k in ("imread", "imwrite", "imshow")}
+    cv_threads, np_print = cv2.getNumThreads(), np.get_printoptions()
+    torch_print = dict(vars(PRINT_OPTS))
+    env = {k: os.environ.get(k) for k in ("NUMEXPR_MAX_THREADS", "OMP_NUM_THREADS")}
+
+    def restore() -> None:
+        for k, f in funcs.items():
+            setattr(cv2, k, f)
+        cv2.setNumThreads(cv_threads)
+        np.set_printoptions(**np_print)
+        torch.set_printoptions(**{k: v for k, v in torch_print.items() if k != "sci_mode"})
+        PRINT_OPTS.sci_mode = torch_print.get("sci_mode")
+        for k, v in env.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return restore
+
+
 @contextlib.contextmanager
 def _wheel_imports():
     """While the wheel loads: a torchvision stand-in (PyPI's build fails to load beside the CPU torch)
@@ -51,6 +78,7 @@ def _wheel_imports():
     served = _torchvision_stand_in() if "torchvision" not in sys.modules else {}
     served.update({name: None for name in ("utils", "utils.general", "utils.metrics")})
     saved = {name: sys.modules.get(name) for name in served}
+    keep = _process_settings()
     try:
         sys.modules.update({k: m for k, m in served.items() if m is not None})
         for name in ("utils", "utils.general", "utils.metrics"):
@@ -63,6 +91,7 @@ def _wheel_imports():
                 sys.modules.pop(name, None)
             else:
                 sys.modules[name] = module
+        keep()
 
 
 class _WheelUnpickler(pickle.Unpickler):
