@@ -269,3 +269,7 @@ def test_mcap_without_depth_or_not_mcap(tmp_path):
     junk.write_bytes(b"this is not an mcap file at all")
     with pytest.raises(InputError, match="junk.mcap: not a readable MCAP"):
         open_scene(junk)
+    header_only = tmp_path / "header.mcap"
+    header_only.write_bytes(b"\x89MCAP0\r\n")  # the magic alone: too short to hold a footer
+    with pytest.raises(InputError, match="header.mcap: not a readable MCAP"):
+        open_scene(header_only)

@@ -146,7 +146,8 @@ class McapSource(Source):
         try:
             self._reader = make_reader(self._file)
             topics, poses = self._scan()
-        except (McapError, EOFError, struct.error, cdr.CdrError, ValueError) as e:
+        except (McapError, EOFError, struct.error, cdr.CdrError, ValueError, OSError) as e:
+            # OSError: a seek before the start, in a file too short to hold a footer
             self._file.close()
             raise InputError(f"not a readable MCAP ({type(e).__name__}: {e})", path) from None
         except BaseException:
