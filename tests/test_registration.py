@@ -63,6 +63,7 @@ def test_depth_in_color_camera_matches_a_tilted_plane():
         t = (Z + oz - a * ox) / (1 - a * (cu - cam.cx) / cam.fx)  # colour-frame depth along each ray
         inner = np.s_[size[1] // 10:-size[1] // 10, size[0] // 10:-size[0] // 10]
         assert (got[inner] > 0).all() and np.abs(got[inner] - t[inner]).max() < 0.01
+        assert got.max() < 2 * Z  # no stand-in value leaks out of the hole filling
 
 
 def test_register_ids_moves_labels_as_register_color_moves_colour():

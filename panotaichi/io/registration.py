@@ -106,8 +106,9 @@ def depth_in_color_camera(depth: np.ndarray, K: Intrinsics, cam: ColorCamera, si
     out = np.where(np.isfinite(out), out, 0.0).reshape(H, W).astype(np.float32)
     # Parallax opens one-pixel cracks behind edges: fill them from the nearest surface around.
     holes = out == 0
-    grown = cv2.erode(np.where(holes, np.float32(np.inf), out), np.ones((3, 3), np.uint8))
-    out = np.where(holes & np.isfinite(grown), grown, out)
+    far = np.float32(np.finfo(np.float32).max)  # what erode also pads the border with
+    grown = cv2.erode(np.where(holes, far, out), np.ones((3, 3), np.uint8))
+    out = np.where(holes & (grown < far), grown, out)
     return cv2.resize(out, (w, h), interpolation=cv2.INTER_NEAREST) if (w, h) != (W, H) else out
 
 
