@@ -39,7 +39,8 @@ def _frames_in(run_dir):
 
 
 @pytest.mark.parametrize("sig, code, said", [(signal.SIGINT, 130, "interrupted"),
-                                             (signal.SIGTERM, 143, "terminated (SIGTERM)")])
+                                             (signal.SIGTERM, 143, "terminated (SIGTERM)"),
+                                             (signal.SIGHUP, 129, "terminated (SIGHUP)")])
 def test_signal_to_subprocess_then_resume(scene, tmp_path, sig, code, said):
     run_dir = tmp_path / "r"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -251,3 +252,20 @@ def test_full_disk_is_reported_not_hidden(scene, tiny_disk, capsys, frames):
     assert not list(run_dir.glob("*.tmp")) and not list(run_dir.glob("*/*.tmp"))
     if (run_dir / "metrics.json").exists():  # written whole or not at all
         json.loads((run_dir / "metrics.json").read_text())
+
+
+def test_resume_of_a_complete_run_keeps_its_metrics(scene, tmp_path, capsys):
+    run_dir = tmp_path / "r"
+    assert main(["stream", str(scene), "--out", str(run_dir), "--max-frames", "3", "--no-panoptic", *FAST]) == 0
+    before = (run_dir / "metrics.json").read_text()
+    assert main(["stream", str(scene), "--resume", str(run_dir), *FAST]) == 2
+    assert "the run is complete already (3 frames): nothing to resume" in capsys.readouterr().err
+    assert (run_dir / "metrics.json").read_text() == before
+
+
+def test_no_panoptic_does_not_read_the_labels(scene, tmp_path):
+    broken = tmp_path / "broken"
+    shutil.copytree(scene, broken)
+    (broken / "panoptic_pred" / "panoptic.json").write_text("{not json")
+    assert main(["stream", str(broken), "--out", str(tmp_path / "r"), "--max-frames", "2", "--no-panoptic", *FAST]) == 0
+    assert main(["stream", str(broken), "--out", str(tmp_path / "r2"), "--max-frames", "2", *FAST]) == 2

@@ -33,7 +33,8 @@ bag) and write the run folder:
 Tracking, mapping, panoptic lifting and recording run as threads joined by bounded queues
 (tracking of frame t+1 overlaps mapping of frame t). A failing stage or Ctrl-C stops every
 stage; the trajectory so far, a checkpoint and a complete .rrd are written before exiting
-(exit code 130 for Ctrl-C, 143 for SIGTERM, which timeout, docker stop and SLURM send).
+(exit code 130 for Ctrl-C, 143 for SIGTERM, which timeout, docker stop and SLURM send,
+129 for SIGHUP).
 Scenes without pseudo-labels (panoptic_pred/) run geometry only, unless --segment labels the
 frames as they stream (a segmentation stage before tracking).
 
@@ -151,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"panotaichi stream: error: {e}\n  what was done so far is in {run_dir}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as e:
-        what = "terminated (SIGTERM)" if isinstance(e, Terminated) else "interrupted"
+        what = f"terminated ({e.signal_name})" if isinstance(e, Terminated) else "interrupted"
         print(f"panotaichi stream: {what}; what was done so far is in {run_dir} "
               f"(continue with --resume {run_dir})", file=sys.stderr)
         return e.exit_code if isinstance(e, Terminated) else 130

@@ -160,7 +160,8 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
         raise UserError("holds a run already: pass --resume to continue it, or another --out", run_dir)
     segmenting = bool(cfg.segment.segmenter) and cfg.panoptic.enabled
     labeler = labeler_factory(cfg) if segmenting else None
-    full = open_scene(scene_dir, cfg.reader, pseudo_labels=not segmenting)
+    reads_labels = cfg.panoptic.enabled and not segmenting
+    full = open_scene(scene_dir, cfg.reader, pseudo_labels=reads_labels)
     total, intrinsics, stored = len(full), full.intrinsics, full.stored
     categories = labeler.categories if segmenting else full.categories
     has_gt, has_labels = full.has_poses, full.has_pseudo_labels or segmenting
@@ -173,6 +174,8 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
     _make_run_dir(run_dir)
     rows = ck["rows"] if ck else []
     offset = rows[-1][0] + 1 if rows else 0
+    if ck is not None and offset >= total:
+        raise UserError(f"the run is complete already ({len(rows)} frames): nothing to resume", run_dir)
 
     core = core_factory(cfg, intrinsics)
     lifter, why = None, None
@@ -237,7 +240,7 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
                    f"{' (' + why + ')' if why else ''}")
     try:
         if offset < total:
-            scene = open_scene(scene_dir, _slice_after(cfg, offset).reader, pseudo_labels=not segmenting)
+            scene = open_scene(scene_dir, _slice_after(cfg, offset).reader, pseudo_labels=reads_labels)
             scene.keep_stored_color = labels_out is not None
             Runner(_offset_frames(scene, offset), stages, sequential=cfg.pipeline.sequential,
                    queue_size=cfg.pipeline.queue_size,
@@ -249,7 +252,7 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
         raise
     except KeyboardInterrupt as e:
         status = "interrupted"
-        recorder.event(f"interrupted ({'SIGTERM' if isinstance(e, Terminated) else 'Ctrl-C'})", "warning")
+        recorder.event(f"interrupted ({e.signal_name if isinstance(e, Terminated) else 'Ctrl-C'})", "warning")
         raise
     except BaseException as e:  # e.g. the scene became unreadable before the stages started
         status = "failed"

@@ -1,5 +1,6 @@
-"""Signals that stop a run: Ctrl-C (SIGINT) and SIGTERM (timeout, docker stop, systemd, SLURM) take
-the same path, a KeyboardInterrupt, so the run folder is finished either way."""
+"""Signals that stop a run: Ctrl-C (SIGINT), SIGTERM (timeout, docker stop, systemd, SLURM) and
+SIGHUP (the terminal closed) take the same path, a KeyboardInterrupt, so the run folder is
+finished either way."""
 
 from __future__ import annotations
 
@@ -11,10 +12,16 @@ from contextlib import contextmanager
 from tqdm import tqdm
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised in the main thread as Ctrl-C's KeyboardInterrupt is."""
+STOPPING = (signal.SIGTERM, signal.SIGHUP)  # besides SIGINT, which Python turns into KeyboardInterrupt
 
-    exit_code = 143  # 128 + SIGTERM, what a shell reports for a process the signal ended
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised in the main thread as Ctrl-C's KeyboardInterrupt is."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signal_name = signal.Signals(signum).name
+        self.exit_code = 128 + signum  # what a shell reports for a process the signal ended
 
 
 def _on_main_thread() -> bool:
@@ -23,19 +30,20 @@ def _on_main_thread() -> bool:
 
 @contextmanager
 def sigterm_as_interrupt():
-    """While inside, SIGTERM raises Terminated in the main thread (elsewhere: no change)."""
+    """While inside, SIGTERM and SIGHUP raise Terminated in the main thread (elsewhere: no change)."""
     if not _on_main_thread():
         yield
         return
 
-    def handler(*_):
-        raise Terminated("SIGTERM")
+    def handler(signum, _frame):
+        raise Terminated(signum)
 
-    previous = signal.signal(signal.SIGTERM, handler)
+    previous = {s: signal.signal(s, handler) for s in STOPPING}
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 @contextmanager
@@ -45,7 +53,7 @@ def shielded():
         yield
         return
     note = lambda *_: tqdm.write("finishing the run folder, one moment...", file=sys.stderr)  # noqa: E731
-    previous = {s: signal.signal(s, note) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {s: signal.signal(s, note) for s in (signal.SIGINT, *STOPPING)}
     try:
         yield
     finally:
