@@ -256,7 +256,8 @@ def _coerce(value: Any, like: Any, where: str) -> Any:
 
 
 def apply_overrides(cfg: Config, overrides: dict[str, dict[str, Any]], source: str = "override") -> Config:
-    """Return cfg with {section: {field: value}} applied; unknown names are ConfigErrors."""
+    """Return cfg with {section: {field: value}} applied; unknown names and values out of range
+    (`validate`) are ConfigErrors."""
     sections = {f.name: f for f in fields(cfg)}
     new = {}
     for sec, values in overrides.items():
@@ -272,7 +273,7 @@ def apply_overrides(cfg: Config, overrides: dict[str, dict[str, Any]], source: s
                 raise ConfigError(f"{source}: unknown option {sec}.{k} (known: {', '.join(sorted(known))})")
             changes[k] = _coerce(v, getattr(current, k), f"{source}: {sec}.{k}")
         new[sec] = replace(current, **changes)
-    return replace(cfg, **new)
+    return validate(replace(cfg, **new))
 
 
 def parse_set(items: list[str]) -> dict[str, dict[str, str]]:
@@ -285,6 +286,29 @@ def parse_set(items: list[str]) -> dict[str, dict[str, str]]:
             raise ConfigError(f"--set {item!r}: expected section.field=value")
         out.setdefault(sec, {})[name] = value
     return out
+
+
+# Counts that must be at least 1 (every other integer field must be at least 0).
+AT_LEAST_ONE = {"reader.stride", "mapping.keyframe_every", "mapping.window", "panoptic.num_regions",
+                "panoptic.hidden", "stl.frames", "pipeline.queue_size", "eval.eval_every", "eval.id_gap",
+                "tracking.coarse_factor", "segment.image_size"}
+FRACTIONS = {"segment.confidence", "segment.iou", "panoptic.confidence_threshold", "map.init_opacity"}
+
+
+def validate(cfg: Config) -> Config:
+    """cfg, or a ConfigError naming the first field out of its range."""
+    for sec in fields(cfg):
+        section = getattr(cfg, sec.name)
+        for f in fields(section):
+            key, v = f"{sec.name}.{f.name}", getattr(section, f.name)
+            if isinstance(v, bool):
+                continue
+            low = 1 if key in AT_LEAST_ONE else 0
+            if isinstance(v, int) and v < low:
+                raise ConfigError(f"{key} = {v}: must be at least {low}")
+            if key in FRACTIONS and not 0.0 <= v <= 1.0:
+                raise ConfigError(f"{key} = {v}: must lie in [0, 1]")
+    return cfg
 
 
 def load_config(path: str | Path | None = None, preset: str | None = None,

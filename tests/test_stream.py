@@ -269,3 +269,13 @@ def test_no_panoptic_does_not_read_the_labels(scene, tmp_path):
     (broken / "panoptic_pred" / "panoptic.json").write_text("{not json")
     assert main(["stream", str(broken), "--out", str(tmp_path / "r"), "--max-frames", "2", "--no-panoptic", *FAST]) == 0
     assert main(["stream", str(broken), "--out", str(tmp_path / "r2"), "--max-frames", "2", *FAST]) == 2
+
+
+def test_bad_scene_fails_before_taichi_starts(tmp_path):
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.run([sys.executable, "-m", "panotaichi", "stream", str(bad), "--out", str(tmp_path / "r")],
+                       capture_output=True, text=True, env=env, timeout=120)
+    assert p.returncode == 2 and "no known scene layout" in p.stderr
+    assert "[Taichi]" not in p.stderr + p.stdout and not (tmp_path / "r").exists()

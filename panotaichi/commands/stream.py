@@ -123,15 +123,19 @@ def default_run_dir(dataset: str) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    from panotaichi import backend
-    from panotaichi.pipeline import StageError
-    from panotaichi.pipeline import run as run_pipeline
-    from panotaichi.pipeline.signals import Terminated, sigterm_as_interrupt
+    from panotaichi.io import open_scene
 
     # Warnings (skipped frames, ...) go to stderr as well as to the recording's event log.
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
     cfg = build_config(args)
     run_dir = Path(args.resume) if args.resume else Path(args.out) if args.out else default_run_dir(args.dataset)
+    # Bad input fails here, in a moment, not after Taichi's start-up.
+    open_scene(args.dataset, cfg.reader, pseudo_labels=cfg.panoptic.enabled and not cfg.segment.segmenter).close()
+    from panotaichi import backend
+    from panotaichi.pipeline import StageError
+    from panotaichi.pipeline import run as run_pipeline
+    from panotaichi.pipeline.signals import Terminated, sigterm_as_interrupt
+
     b = cfg.backend
     info = backend.init(arch=b.arch, threads=b.threads or None, offline_cache=b.offline_cache,
                         torch_threads=b.torch_threads, pin_workers=b.pin_workers)
