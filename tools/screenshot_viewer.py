@@ -39,7 +39,7 @@ def connect_when_loaded(url: str, viewer: subprocess.Popen, timeout_s: float) ->
             state = client.get_state()
             if state.recordings and not state.loading:
                 return client
-        except ConnectionError:  # the viewer's control server is not up yet
+        except (ConnectionError, TimeoutError):  # the control server is not up, or busy loading
             if time.monotonic() > deadline:
                 raise
         if time.monotonic() > deadline:
