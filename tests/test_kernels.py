@@ -1,4 +1,4 @@
-"""Forward of the Taichi splatting kernels against the dense PyTorch twin (issue 3, Show)."""
+"""Forward of the Taichi splatting kernels against the dense PyTorch twin ."""
 
 import threading
 

@@ -1,4 +1,4 @@
-"""Backward of the Taichi splatting kernels: gradcheck and the dense twin's autograd (issue 3)."""
+"""Backward of the Taichi splatting kernels: gradcheck and the dense twin's autograd."""
 
 import pytest
 import torch

@@ -1,6 +1,6 @@
 """The dense pure-PyTorch twin of the splatting kernels: every pixel against every Gaussian.
 
-It implements the pinned math of issue 3 directly and is differentiable by torch autograd, so
+It implements the pinned splatting math directly and is differentiable by torch autograd, so
 the tests use it as the independent reference for the Taichi kernels' outputs and gradients.
 Memory is O(H*W*N): meant for small images (tests), not for SLAM.
 """

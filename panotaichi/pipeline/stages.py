@@ -214,7 +214,7 @@ class RecordingStage:
             self.seconds.setdefault(st, []).append(s)
             scalars[f"time/{st}_ms"] = s * 1000.0
         if frame.pose_gt is not None:
-            # Over this session's frames with ground truth (the pairs of a resumed run start here).
+            # Over the frames of this process with ground truth (a resumed run's pairs start here).
             self.ate_pairs.append((pose[:3, 3], np.asarray(frame.pose_gt)[:3, 3]))
             if len(self.ate_pairs) >= 3:
                 est, gt = (np.array(x) for x in zip(*self.ate_pairs))
