@@ -15,7 +15,8 @@ def add_backend_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None, help="CPU threads for Taichi (default: all cores)")
 
 
-def add_reader_options(p: argparse.ArgumentParser) -> None:
+def add_reader_options(p: argparse.ArgumentParser, resize: bool = True) -> None:
+    """Layout and slicing options; with `resize`, also --size and --scale."""
     g = p.add_argument_group("reader")
     g.add_argument("--format", default=None,
                    choices=["auto", "replica", "tum", "7scenes", "scannet", "mcap"],
@@ -23,11 +24,12 @@ def add_reader_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--start", type=int, default=None, help="first frame to use (default: 0)")
     g.add_argument("--stride", type=int, default=None, help="use every STRIDE-th frame (default: 1)")
     g.add_argument("--max-frames", type=int, default=None, help="stop after this many frames (default: all)")
-    g.add_argument("--size", default=None, metavar="WxH",
-                   help="resize frames to WxH (intrinsics scaled to match; depth nearest-neighbour)")
-    g.add_argument("--scale", type=float, default=None, help="resize frames by this factor instead of --size")
     g.add_argument("--skip-bad-frames", action="store_true", default=None,
                    help="skip (and count) corrupt frames with a warning instead of stopping")
+    if resize:
+        g.add_argument("--size", default=None, metavar="WxH",
+                       help="resize frames to WxH (intrinsics scaled to match; depth nearest-neighbour)")
+        g.add_argument("--scale", type=float, default=None, help="resize frames by this factor instead of --size")
 
 
 def add_config_options(p: argparse.ArgumentParser) -> None:

@@ -11,9 +11,9 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from panotaichi.commands._common import add_config_options, config_from_args
+from panotaichi.commands._common import add_config_options, add_reader_options, config_from_args
 from panotaichi.config import apply_overrides
-from panotaichi.errors import ConfigError
+from panotaichi.errors import ConfigError, InputError
 
 DESCRIPTION = """\
 Run a 2D segmentation model over every frame of a scene and write its panoptic labels in COCO
@@ -43,12 +43,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--out", metavar="DIR", default=None, help="labels folder (default: SCENE/panoptic_pred)")
     p.add_argument("--force", action="store_true", help="label every frame again, replacing what DIR holds")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: all cores)")
-    p.add_argument("--format", default=None, choices=["auto", "replica", "tum", "7scenes", "scannet", "mcap"],
-                   help="force a scene layout instead of detecting it (default: auto)")
-    p.add_argument("--start", type=int, default=None, help="first frame to label (default: 0)")
-    p.add_argument("--stride", type=int, default=None, help="label every STRIDE-th frame (default: 1)")
-    p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames (default: all)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_reader_options(p, resize=False)  # labels are made at the stored size
     add_config_options(p)
     p.set_defaults(func=run)
 
@@ -77,7 +73,13 @@ def run(args: argparse.Namespace) -> int:
               f"{len(scene)} frames done already)", file=sys.stderr)
         t0 = time.perf_counter()
         for i in tqdm(todo, desc="label", unit="frame", file=sys.stderr, disable=args.no_progress, dynamic_ncols=True):
-            frame = scene.frame(i)
+            try:
+                frame = scene.frame(i)
+            except InputError as e:
+                if not cfg.reader.skip_bad_frames:
+                    raise
+                tqdm.write(f"warning: skipping {scene.entries[i].name}: {e}", file=sys.stderr)
+                continue
             labels = labeler.label(frame, scene.stored)
             writer.write(frame.name, labels.stored.ids, labels.stored.segments, image_id=frame.name)
         writer.close()
