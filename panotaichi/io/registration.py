@@ -47,6 +47,15 @@ class ColorCamera:
 SEVEN_SCENES_COLOR = ColorCamera(fx=525.8, fy=525.8, cx=321.2, cy=234.4, offset=(-0.031, 0.013, 0.0))
 
 
+def _to_color(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: Intrinsics, cam: ColorCamera):
+    """Depth pixels (u, v) at depth z (arrays of one shape) -> the colour camera's (column, row, depth)."""
+    ox, oy, oz = cam.offset
+    x = (u - K.cx) / K.fx * z + ox
+    y = (v - K.cy) / K.fy * z + oy
+    zc = z + oz
+    return x / zc * cam.fx + cam.cx, y / zc * cam.fy + cam.cy, zc
+
+
 def _color_coords(depth: np.ndarray, K: Intrinsics, cam: ColorCamera) -> tuple[np.ndarray, np.ndarray]:
     """Where the colour camera sees each depth pixel's point: (H,W) float32 column and row maps.
     Where depth is missing, the frame's median depth stands in."""
@@ -54,11 +63,8 @@ def _color_coords(depth: np.ndarray, K: Intrinsics, cam: ColorCamera) -> tuple[n
     valid = depth > 0
     z = np.where(valid, depth, np.median(depth[valid]) if valid.any() else 1.0).astype(np.float64)
     u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-    ox, oy, oz = cam.offset
-    x = (u - K.cx) / K.fx * z + ox
-    y = (v - K.cy) / K.fy * z + oy
-    zc = z + oz
-    return (x / zc * cam.fx + cam.cx).astype(np.float32), (y / zc * cam.fy + cam.cy).astype(np.float32)
+    cu, cv_, _ = _to_color(u, v, z, K, cam)
+    return cu.astype(np.float32), cv_.astype(np.float32)
 
 
 def register_color(color: np.ndarray, depth: np.ndarray, K: Intrinsics, cam: ColorCamera) -> np.ndarray:
@@ -93,13 +99,8 @@ def depth_in_color_camera(depth: np.ndarray, K: Intrinsics, cam: ColorCamera, si
     low = cam.scaled(W / w, H / h)
     valid = depth > 0
     v, u = np.nonzero(valid)
-    z = depth[valid].astype(np.float64)
-    ox, oy, oz = cam.offset
-    x = (u - K.cx) / K.fx * z + ox
-    y = (v - K.cy) / K.fy * z + oy
-    zc = z + oz
-    cu = np.rint(x / zc * low.fx + low.cx).astype(np.intp)
-    cv_ = np.rint(y / zc * low.fy + low.cy).astype(np.intp)
+    cu, cv_, zc = _to_color(u.astype(np.float64), v.astype(np.float64), depth[valid].astype(np.float64), K, low)
+    cu, cv_ = np.rint(cu).astype(np.intp), np.rint(cv_).astype(np.intp)
     inside = (zc > 0) & (cu >= 0) & (cu < W) & (cv_ >= 0) & (cv_ < H)
     out = np.full(H * W, np.inf)
     np.minimum.at(out, cv_[inside] * W + cu[inside], zc[inside])
