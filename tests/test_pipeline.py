@@ -314,3 +314,34 @@ def test_scene_without_pseudo_labels_runs_geometry_only(scene, tmp_path, capsys)
     rrd = RrdContents(tmp_path / "r" / "recording.rrd")
     assert not rrd.frames(f"{IMG}/render/semantic", "SegmentationImage:buffer")
     assert rrd.frames(f"{IMG}/render/rgb", "EncodedImage:blob") == set(range(N))
+
+
+def _with_bad_frame(scene, tmp_path, index: int):
+    import shutil
+
+    bad = tmp_path / "scene"
+    shutil.copytree(scene, bad)
+    (bad / "results" / f"frame{index:06d}.jpg").write_bytes(b"not a jpeg")
+    return bad
+
+
+def test_bad_first_frame_is_skipped_and_the_count_kept(scene, tmp_path):
+    core_f, lift_f = factories()
+    m = run(_with_bad_frame(scene, tmp_path, 0), config(reader__skip_bad_frames=True), tmp_path / "r",
+            core_factory=core_f, lifter_factory=lift_f, progress=False)
+    assert m["status"] == "complete" and m["frames"] == N - 1 and m["skipped_frames"] == 1
+    stamps, _ = read_tum_trajectory(tmp_path / "r" / "trajectory.txt")
+    assert len(stamps) == N - 1 and 0 not in stamps.tolist()
+
+
+@pytest.mark.parametrize("sequential", [False, True])
+def test_bad_frame_without_skipping_keeps_the_frames_before_it(scene, tmp_path, sequential):
+    core_f, lift_f = factories(0.1)  # slow stages: the reader meets the bad frame with frames in flight
+    with pytest.raises(StageError, match="reader"):
+        run(_with_bad_frame(scene, tmp_path, 3), config(pipeline__sequential=sequential, pipeline__checkpoint_every=0),
+            tmp_path / "r",
+            core_factory=core_f, lifter_factory=lift_f, progress=False)
+    stamps, _ = read_tum_trajectory(tmp_path / "r" / "trajectory.txt")
+    assert len(stamps) == 3
+    m = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    assert m["status"] == "failed" and m["frames"] == 3

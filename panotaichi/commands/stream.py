@@ -169,6 +169,8 @@ def summary(run_dir: Path, metrics: dict) -> str:
              f"  {metrics['frames']} frames, {metrics['fps']:.2f} frames/s, {metrics['gaussians']} Gaussians"
              if metrics.get("fps") else f"  {metrics['frames']} frames, {metrics['gaussians']} Gaussians",
              f"  recording: {run_dir / 'recording.rrd'} (rerun {run_dir / 'recording.rrd'})"]
+    if metrics.get("skipped_frames"):
+        lines.insert(2, f"  {metrics['skipped_frames']} bad frames skipped (--skip-bad-frames)")
     scores = metrics.get("eval")
     if scores:
         from panotaichi.eval.report import format_table

@@ -82,9 +82,19 @@ def _intrinsics_from_K(K: np.ndarray, width: int, height: int) -> Intrinsics:
     return Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height))
 
 
-def _image_size(path: Path) -> tuple[int, int]:
-    """(width, height) of the first frame, which fixes the scene's native size."""
-    return tuple(read_color(path).shape[1::-1])
+SIZE_PROBES = 5  # frames tried for the native size, so one bad first frame can be skipped
+
+
+def _image_size(paths: list[Path], read=read_color) -> tuple[int, int]:
+    """(width, height) of the first of `paths` that decodes, which fixes the scene's native size;
+    the first frame's InputError when none of the first SIZE_PROBES does."""
+    first_error = None
+    for path in paths[:SIZE_PROBES]:
+        try:
+            return tuple(read(path).shape[1::-1])
+        except InputError as e:
+            first_error = first_error or e
+    raise first_error
 
 
 def _numbered(folder: Path, pattern: str) -> list[Path]:
@@ -116,7 +126,7 @@ class ReplicaSource(Source):
         colors = _numbered(results, "frame*.jpg")
         if not colors:
             raise InputError("not a Replica scene: no results/frame%06d.jpg", root)
-        K, self.depth_scale, cam_from = self._camera(root, colors[0])
+        K, self.depth_scale, cam_from = self._camera(root, colors)
         self.details = {"camera": cam_from + (", cx/cy - 0.5 (replica_center_fix)" if center_fix else "")}
         if center_fix:
             K = Intrinsics(K.fx, K.fy, K.cx - 0.5, K.cy - 0.5, K.width, K.height)
@@ -134,7 +144,7 @@ class ReplicaSource(Source):
                                       None if poses is None else (fid, poses[fid])))
 
     @staticmethod
-    def _camera(root: Path, first: Path) -> tuple[Intrinsics, float, str]:
+    def _camera(root: Path, colors: list[Path]) -> tuple[Intrinsics, float, str]:
         for folder in (root, root.parent):
             path = folder / "cam_params.json"
             if path.is_file():
@@ -148,11 +158,11 @@ class ReplicaSource(Source):
                                      f"({type(e).__name__}: {e})", path) from None
                 if not (np.isfinite(scale) and scale > 0):
                     raise InputError(f"depth scale must be a positive number of units per metre, got {scale:g}", path)
-                w, h = _image_size(first)
+                w, h = _image_size(colors)
                 if (w, h) != (K.width, K.height):
-                    raise InputError(f"camera is {K.width}x{K.height} but {first.name} is {w}x{h}", path)
+                    raise InputError(f"camera is {K.width}x{K.height} but the frames are {w}x{h}", path)
                 return K, scale, str(path)
-        w, h = _image_size(first)
+        w, h = _image_size(colors)
         K = REPLICA_DEFAULT
         if (w, h) != (K.width, K.height):
             raise InputError(f"no cam_params.json here or in the parent folder, and the images are {w}x{h}, "
@@ -242,7 +252,7 @@ class TumSource(Source):
             raise InputError("no frames listed", root / "rgb.txt")
         if not dep:
             raise InputError("no frames listed", root / "depth.txt")
-        self.intrinsics, cam_from = self._camera(root, root / rgb[0][1])
+        self.intrinsics, cam_from = self._camera(root, [root / name for _, name in rgb])
         self.details = {"camera": cam_from}
         gt_path = root / "groundtruth.txt"
         gt_t, gt_line, gt_vals = self._read_groundtruth(gt_path) if gt_path.is_file() else ([], [], [])
@@ -266,8 +276,8 @@ class TumSource(Source):
                              f"within {TUM_MAX_DT} s", root)
 
     @staticmethod
-    def _camera(root: Path, first: Path) -> tuple[Intrinsics, str]:
-        w, h = _image_size(first)
+    def _camera(root: Path, colors: list[Path]) -> tuple[Intrinsics, str]:
+        w, h = _image_size(colors)
         path = root / "intrinsics.txt"
         if path.is_file():
             vals = _read_matrix(path, 1, 4)[0]
@@ -332,7 +342,7 @@ class SevenScenesSource(Source):
         colors = _numbered(root, "frame-*.color.jpg") or _numbered(root, "frame-*.color.png")
         if not colors:
             raise InputError("not a 7-Scenes scene: no frame-%06d.color.jpg or .png", root)
-        w, h = _image_size(colors[0])
+        w, h = _image_size(colors)
         path = root / "camera-intrinsics.txt"
         K = _read_matrix(path, 3, 3) if path.is_file() else None
         fx, fy, cx, cy = SEVEN_SCENES_DEFAULT if K is None else (K[0, 0], K[1, 1], K[0, 2], K[1, 2])
@@ -378,9 +388,9 @@ class ScanNetSource(Source):
         if not kpath.is_file():
             raise InputError("intrinsics not found", kpath)
         K = _read_matrix(kpath, 4, 4)
-        first_depth = root / "depth" / f"{colors[0].stem}.png"
-        d0 = read_depth_png(first_depth, 1000.0)
-        self.intrinsics = _intrinsics_from_K(K, d0.shape[1], d0.shape[0])
+        w, h = _image_size([root / "depth" / f"{p.stem}.png" for p in colors],
+                           read=lambda path: read_depth_png(path, 1000.0))
+        self.intrinsics = _intrinsics_from_K(K, w, h)
         self.details = {"camera": str(kpath), "colour": "resized to the depth size"}
         self.entries = [Entry(_frame_number(p.stem), float(_frame_number(p.stem)), p.stem, p,
                               root / "depth" / f"{p.stem}.png", root / "pose" / f"{p.stem}.txt") for p in colors]

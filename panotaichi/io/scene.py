@@ -157,14 +157,25 @@ class Scene:
 
     def identity(self) -> dict:
         """What tells this scene from another whatever the slicing and size (a run keeps it in
-        scene.json): layout, camera, the frame names and the first frame's depth, hashed."""
+        scene.json): layout, camera, the frame names and the first readable frame's depth, hashed."""
         names = [e.name for e in self._src.entries]
         K = self.native_intrinsics
-        _, depth, _ = self._src.load(self._src.entries[0])
+        depth = self._first_depth()
         return {"layout": self.layout, "frames": len(names), "first": names[0], "last": names[-1],
                 "names_sha1": hashlib.sha1("\n".join(names).encode()).hexdigest()[:16],
                 "first_depth_sha1": hashlib.sha1(np.ascontiguousarray(depth).tobytes()).hexdigest()[:16],
                 "camera": [round(float(v), 3) for v in (K.fx, K.fy, K.cx, K.cy)], "size": [K.width, K.height]}
+
+    def _first_depth(self) -> np.ndarray:
+        """The native depth of the first frame that decodes among the first few (a bad frame 0
+        is for skip_bad_frames to pass over, not the fingerprint to fail on)."""
+        first_error = None
+        for e in self._src.entries[:5]:
+            try:
+                return self._src.load(e)[1]
+            except InputError as err:
+                first_error = first_error or err
+        raise first_error
 
     def depth_range(self, samples: int = 5) -> tuple[float, float] | None:
         """(min, max) valid depth in metres over `samples` frames spread over the sequence; None if all

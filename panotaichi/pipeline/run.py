@@ -25,7 +25,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -221,9 +221,11 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
     skipped0 = ck["skipped"] if ck else 0
     scene = None
 
+    def skipped() -> int:
+        return skipped0 + (scene.skipped if scene is not None else 0)
+
     def checkpoint() -> None:
-        save_checkpoint(run_dir, core, lifter, trajectory.rows, recorder.recording_id,
-                        skipped0 + (scene.skipped if scene is not None else 0))
+        save_checkpoint(run_dir, core, lifter, trajectory.rows, recorder.recording_id, skipped())
 
     every = max(cfg.pipeline.checkpoint_every, 0)
 
@@ -265,10 +267,10 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
                 labels_out.close()
             except OSError as e:  # panoptic.json keeps the frames of its last flush
                 _say(f"warning: could not write {labels_out.folder}: {e}")
+        parts = _Parts(run_dir, cfg, scene_dir, core, lifter, trajectory, record, recorder, mcap, categories)
+        outcome = _Outcome(status, time.perf_counter() - t0, offset, skipped(), evaluate and status == "complete")
         with shielded():
-            metrics = _finish(run_dir, cfg, scene_dir, core, lifter, trajectory, record, recorder, mcap, categories,
-                              checkpoint, status, time.perf_counter() - t0, offset,
-                              evaluate and status == "complete", progress)
+            metrics = _finish(parts, outcome, checkpoint, progress)
         if scene is not None:
             scene.close()
     if metrics.get("write_failures"):
@@ -278,10 +280,38 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
     return metrics
 
 
-def _finish(run_dir, cfg, scene_dir, core, lifter, trajectory, record, recorder, mcap, categories, checkpoint,
-            status, seconds, offset, evaluate, progress) -> dict:
+@dataclass(frozen=True)
+class _Parts:
+    """What a run has built, for `_finish` to write out."""
+
+    run_dir: Path
+    cfg: Config
+    scene_dir: str | Path
+    core: object
+    lifter: object | None
+    trajectory: Trajectory
+    record: RecordingStage
+    recorder: RerunRecorder
+    mcap: McapRecorder | None
+    categories: dict | None
+
+
+@dataclass(frozen=True)
+class _Outcome:
+    """How this session of the run went."""
+
+    status: str  # complete | interrupted | failed
+    seconds: float
+    offset: int  # frames done before this session
+    skipped: int  # bad frames passed over, all sessions
+    evaluate: bool
+
+
+def _finish(parts: _Parts, outcome: _Outcome, checkpoint, progress: bool) -> dict:
     """Everything that must reach the disk however the run ended; each step on its own. What
     could not be written is listed in metrics["write_failures"]."""
+    run_dir, cfg, core, lifter, trajectory = parts.run_dir, parts.cfg, parts.core, parts.lifter, parts.trajectory
+    recorder, status, seconds = parts.recorder, outcome.status, outcome.seconds
     failed: list[str] = []
     disk_full = False
 
@@ -295,18 +325,19 @@ def _finish(run_dir, cfg, scene_dir, core, lifter, trajectory, record, recorder,
             # torch reports a full disk as a bare position mismatch: ask the file system too.
             disk_full = disk_full or getattr(e, "errno", None) == errno.ENOSPC or _low_on_space(run_dir)
 
-    done = len(trajectory.rows) - offset
+    done = len(trajectory.rows) - outcome.offset
     attempt("the checkpoint", checkpoint)
     if trajectory.rows:
         attempt("map.ply", lambda: core.gmap.save_ply(run_dir / "map.ply"))
     if status == "complete" and trajectory.rows:
-        attempt("the final renders", lambda: _final_outputs(run_dir, cfg, core, lifter, trajectory, categories,
+        attempt("the final renders", lambda: _final_outputs(run_dir, cfg, core, lifter, trajectory, parts.categories,
                                                            progress))
-    per_stage = {st: float(np.mean(v)) for st, v in record.seconds.items()}
+    per_stage = {st: float(np.mean(v)) for st, v in parts.record.seconds.items()}
     metrics = {
         "status": status,
         "frames": len(trajectory.rows),
         "frames_this_session": done,
+        "skipped_frames": outcome.skipped,
         "seconds": seconds,
         "fps": done / seconds if seconds > 0 else None,
         "sequential": cfg.pipeline.sequential,
@@ -314,13 +345,13 @@ def _finish(run_dir, cfg, scene_dir, core, lifter, trajectory, record, recorder,
         "gaussians": int(core.gmap.n),
         "panoptic": lifter is not None,
     }
-    if record.ate_cm is not None:
-        metrics["ate_rmse_cm_online"] = record.ate_cm
-    if evaluate:
+    if parts.record.ate_cm is not None:
+        metrics["ate_rmse_cm_online"] = parts.record.ate_cm
+    if outcome.evaluate:
         def score():
             from panotaichi.eval.report import evaluate_run, json_ready
 
-            metrics["eval"] = json_ready(evaluate_run(run_dir, scene_dir, cfg.reader, cfg.eval, progress=progress))
+            metrics["eval"] = json_ready(evaluate_run(run_dir, parts.scene_dir, cfg.reader, cfg.eval, progress=progress))
         attempt("the evaluation", score)
     attempt("metrics.json", lambda: write_bytes(run_dir / "metrics.json", (json.dumps(metrics, indent=2) + "\n").encode()))
     recorder.event(f"run {status}: {len(trajectory.rows)} frames, {metrics['gaussians']} Gaussians")
@@ -330,8 +361,8 @@ def _finish(run_dir, cfg, scene_dir, core, lifter, trajectory, record, recorder,
         _say(f"warning: {recorder.warning}" + (f" (the file {recorder.path} is complete)" if complete else ""))
     if not complete:
         failed.append(f"{RRD} (cut short)")
-    if mcap is not None:
-        attempt("the MCAP", mcap.close)
+    if parts.mcap is not None:
+        attempt("the MCAP", parts.mcap.close)
     _merge_parts(run_dir)
     if failed:
         metrics["write_failures"] = failed

@@ -15,9 +15,11 @@ Barrier: after an item for which `barrier(item)` is true, the source emits nothi
 every stage has finished that item, then calls `on_barrier(item)` (a checkpoint sees a pipeline
 with nothing in flight).
 
-Faults: the first exception in any thread sets the stop event; every thread leaves at its next
+Faults: the first exception in any stage sets the stop event; every thread leaves at its next
 queue operation; `run` re-raises it in the calling thread as a StageError naming the stage and
-the frame. Ctrl-C in the calling thread does the same and re-raises KeyboardInterrupt.
+the frame. A source that raises ends the stream instead: the frames it gave before are finished
+by every stage, then its error is raised the same way. Ctrl-C in the calling thread stops
+everything and re-raises KeyboardInterrupt.
 """
 
 from __future__ import annotations
@@ -79,6 +81,7 @@ class Runner:
         self.fail_at = fail_at
         self.stop = stop or threading.Event()  # stages that block on each other watch it too
         self._error: StageError | None = None
+        self._source_error: StageError | None = None  # raised once the frames before it are done
         self._err_lock = threading.Lock()
         self._done = 0  # items every stage has finished
         self._done_cv = threading.Condition()
@@ -158,8 +161,18 @@ class Runner:
                     name = "checkpoint"
                     self.on_barrier(frame)
             self._put(out, _END)
+        except Exception as e:
+            if name != "reader":
+                self._fail(name, frame if isinstance(frame, Frame) else None, e)
+                return
+            self._source_failed(e)  # the stages finish the frames already read
+            self._put(out, _END)
         except BaseException as e:
             self._fail(name, frame if isinstance(frame, Frame) else None, e)
+
+    def _source_failed(self, e: BaseException) -> None:
+        self._source_error = StageError("reader", None, e)
+        self._source_error.__cause__ = e
 
     def _hand_on(self, outq: queue.Queue | None, item) -> bool:
         """Pass an item to the next stage (or count it done after the last); False on stop."""
@@ -247,6 +260,8 @@ class Runner:
             raise interrupted
         if self._error is not None:
             raise self._error
+        if self._source_error is not None:
+            raise self._source_error
 
     @property
     def done(self) -> int:
