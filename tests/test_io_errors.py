@@ -79,17 +79,36 @@ def test_colour_of_wrong_size(seven):
     assert _frame_error(seven) == f"{path}: image is 16x12 but the scene's camera is 32x24"
 
 
-def test_pose_with_nan(seven, replica):
+def _set_traj_value(replica, line: int, value: str, at: int = 3) -> None:
+    lines = (replica / "traj.txt").read_text().splitlines()
+    tokens = lines[line].split()
+    lines[line] = " ".join(tokens[:at] + [value] + tokens[at + 1:])
+    (replica / "traj.txt").write_text("\n".join(lines) + "\n")
+
+
+def test_pose_with_nan_or_inf_drops_only_the_ground_truth(seven, replica):
+    """A lost pose (ScanNet writes -inf) leaves a usable RGB-D frame with no ground truth."""
     path = seven / "frame-000002.pose.txt"
     T = np.loadtxt(path)
     T[0, 3] = np.nan
     np.savetxt(path, T)
-    assert _frame_error(seven) == f"{path}: pose has NaN or inf"
-    lines = (replica / "traj.txt").read_text().splitlines()
-    tokens = lines[2].split()
-    lines[2] = " ".join(tokens[:3] + ["nan"] + tokens[4:])
-    (replica / "traj.txt").write_text("\n".join(lines) + "\n")
-    assert _frame_error(replica) == f"{replica / 'traj.txt'}: line 3: pose has NaN or inf"
+    _set_traj_value(replica, 2, "-inf")
+    for root in (seven, replica):
+        scene = open_scene(root)
+        frame = scene.frame(2)
+        assert frame.pose_gt is None and frame.depth.any() and scene.frame(1).pose_gt is not None
+        assert scene.check_poses() == (1, 0)
+
+
+def test_broken_pose_is_found_without_decoding_the_frames(replica):
+    """check_poses reads every pose (`info` and `stream` call it), not just sampled frames."""
+    _set_traj_value(replica, 3, "7.0", at=0)  # R[0, 0]: no longer orthonormal
+    scene = open_scene(replica)
+    with pytest.raises(InputError, match="line 4: pose is not a rigid transform"):
+        scene.check_poses()
+    from panotaichi.config import ReaderConfig
+
+    assert open_scene(replica, ReaderConfig(skip_bad_frames=True)).check_poses() == (0, 1)
 
 
 def test_pose_not_rigid(seven):

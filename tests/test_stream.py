@@ -271,11 +271,20 @@ def test_no_panoptic_does_not_read_the_labels(scene, tmp_path):
     assert main(["stream", str(broken), "--out", str(tmp_path / "r2"), "--max-frames", "2", *FAST]) == 2
 
 
-def test_bad_scene_fails_before_taichi_starts(tmp_path):
+def _broken_pose_late(scene, folder):
+    shutil.copytree(scene, folder)
+    lines = (folder / "traj.txt").read_text().splitlines()
+    lines[11] = " ".join(["7.0"] + lines[11].split()[1:])  # frame 11's rotation, past info's samples
+    (folder / "traj.txt").write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.parametrize("make_bad, said", [(lambda scene, p: p.mkdir(), "no known scene layout"),
+                                           (_broken_pose_late, "line 12: pose is not a rigid transform")])
+def test_bad_scene_fails_before_taichi_starts(scene, tmp_path, make_bad, said):
     bad = tmp_path / "bad"
-    bad.mkdir()
+    make_bad(scene, bad)
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     p = subprocess.run([sys.executable, "-m", "panotaichi", "stream", str(bad), "--out", str(tmp_path / "r")],
                        capture_output=True, text=True, env=env, timeout=120)
-    assert p.returncode == 2 and "no known scene layout" in p.stderr
+    assert p.returncode == 2 and said in p.stderr
     assert "[Taichi]" not in p.stderr + p.stdout and not (tmp_path / "r").exists()

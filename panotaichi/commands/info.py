@@ -24,6 +24,7 @@ def describe(scene) -> dict:
     """The facts `info` prints, as a JSON-ready dict."""
     K = scene.intrinsics
     depth = scene.depth_range()
+    poses = scene.check_poses()
     return {
         "scene": str(scene.root),
         "layout": scene.layout,
@@ -34,11 +35,20 @@ def describe(scene) -> dict:
         "intrinsics": {"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy},
         "depth_range_m": None if depth is None else [round(depth[0], 4), round(depth[1], 4)],
         "poses": scene.has_poses,
+        "poses_lost": poses.lost,
+        "poses_broken": poses.broken,
         "pseudo_labels": scene.has_pseudo_labels,
         "gt_labels": scene.has_gt_labels,
         "categories": None if scene.categories is None else len(scene.categories),
         "details": scene.details,
     }
+
+
+def _pose_notes(d: dict) -> str:
+    notes = [f"{d['poses_lost']} frames lost (NaN/inf: not scored)"] if d["poses_lost"] else []
+    if d["poses_broken"]:
+        notes.append(f"{d['poses_broken']} broken (skipped)")
+    return f" ({'; '.join(notes)})" if notes else ""
 
 
 def _yes(b: bool) -> str:
@@ -62,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
         ("resolution", f"{d['width']}x{d['height']}"),
         ("intrinsics", f"fx={K['fx']:.3f} fy={K['fy']:.3f} cx={K['cx']:.3f} cy={K['cy']:.3f}"),
         ("depth range", "no valid depth in the sampled frames" if dr is None else f"{dr[0]:.3f} - {dr[1]:.3f} m"),
-        ("poses", _yes(d["poses"])),
+        ("poses", _yes(d["poses"]) + _pose_notes(d)),
         ("pseudo-labels", _yes(d["pseudo_labels"])),
         ("gt labels", _yes(d["gt_labels"])),
         ("categories", "none" if d["categories"] is None else str(d["categories"])),

@@ -130,7 +130,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = build_config(args)
     run_dir = Path(args.resume) if args.resume else Path(args.out) if args.out else default_run_dir(args.dataset)
     # Bad input fails here, in a moment, not after Taichi's start-up.
-    open_scene(args.dataset, cfg.reader, pseudo_labels=cfg.panoptic.enabled and not cfg.segment.segmenter).close()
+    with open_scene(args.dataset, cfg.reader, pseudo_labels=cfg.panoptic.enabled and not cfg.segment.segmenter) as s:
+        s.check_poses()
     from panotaichi import backend
     from panotaichi.pipeline import StageError
     from panotaichi.pipeline import run as run_pipeline

@@ -60,8 +60,17 @@ def check_pose(T: np.ndarray, where: Path, what: str = "pose") -> np.ndarray:
     return T
 
 
-def read_pose_file(path: Path) -> np.ndarray:
-    """A camera-to-world 4x4 from a text file of 16 numbers (7-Scenes, ScanNet)."""
+def ground_truth_pose(T: np.ndarray, where: Path, what: str = "pose") -> np.ndarray | None:
+    """check_pose for a ground-truth pose, except that one with NaN or inf (how ScanNet marks a
+    frame its tracker lost) is no ground truth for that frame, not a bad frame: None."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape == (4, 4) and not np.all(np.isfinite(T)):
+        return None
+    return check_pose(T, where, what)
+
+
+def read_pose_file(path: Path) -> np.ndarray | None:
+    """A camera-to-world 4x4 from a text file of 16 numbers (7-Scenes, ScanNet); None when lost."""
     if not path.is_file():
         raise InputError("pose file not found", path)
     try:
@@ -70,7 +79,7 @@ def read_pose_file(path: Path) -> np.ndarray:
         raise InputError("pose file holds something other than numbers", path) from None
     if vals.size != 16:
         raise InputError(f"pose file must hold 16 numbers (a 4x4 matrix), found {vals.size}", path)
-    return check_pose(vals.reshape(4, 4), path)
+    return ground_truth_pose(vals.reshape(4, 4), path)
 
 
 def check_same_size(color: np.ndarray, depth: np.ndarray, depth_path: Path | str) -> None:

@@ -18,7 +18,7 @@ import numpy as np
 
 from panotaichi.errors import InputError
 from panotaichi.geometry import make_pose, quat_to_rotmat
-from panotaichi.io.images import (check_pose, check_same_size, read_color, read_depth_png, read_pose_file,
+from panotaichi.io.images import (check_same_size, ground_truth_pose, read_color, read_depth_png, read_pose_file,
                                   resize_color)
 from panotaichi.io.registration import SEVEN_SCENES_COLOR, ColorCamera
 from panotaichi.types import Intrinsics
@@ -49,8 +49,13 @@ class Source:
 
     def load(self, e: Entry) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """-> colour (H,W,3) uint8 RGB as stored (in `color_camera` where set), depth (H,W) float32 m,
-        pose (4,4) c2w or None, at native size."""
+        `self.pose(e)`, at native size."""
         raise NotImplementedError
+
+    def pose(self, e: Entry) -> np.ndarray | None:
+        """The ground-truth (4,4) c2w of one frame without decoding its images; None where there is
+        none or it is marked lost (not finite); InputError when it is broken."""
+        return None
 
     def close(self) -> None:
         pass
@@ -171,7 +176,7 @@ class ReplicaSource(Source):
 
     @staticmethod
     def _read_traj(path: Path, n_frames: int) -> np.ndarray:
-        """(N,4,4) poses, one per line; a line with NaN is kept (that frame fails when loaded)."""
+        """(N,4,4) poses, one per line; a line with NaN is kept (that frame has no ground truth)."""
         lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
         poses = np.empty((len(lines), 4, 4))
         for i, line in enumerate(lines):
@@ -191,11 +196,13 @@ class ReplicaSource(Source):
         _check_native(color, self.intrinsics, e.color)
         depth = read_depth_png(e.depth, self.depth_scale)
         check_same_size(color, depth, e.depth)
-        pose = None
-        if e.pose is not None:
-            line, T = e.pose
-            pose = check_pose(T, self._traj, f"line {line + 1}: pose")
-        return color, depth, pose
+        return color, depth, self.pose(e)
+
+    def pose(self, e: Entry) -> np.ndarray | None:
+        if e.pose is None:
+            return None
+        line, T = e.pose
+        return ground_truth_pose(T, self._traj, f"line {line + 1}: pose")
 
 
 # ------------------------------------------------------------------------------------------ TUM
@@ -311,14 +318,15 @@ class TumSource(Source):
         _check_native(color, self.intrinsics, e.color)
         depth = read_depth_png(e.depth, TUM_DEPTH_SCALE)
         check_same_size(color, depth, e.depth)
-        pose = None
-        if e.pose is not None:
-            line, v = e.pose
-            what = f"line {line}: pose"
-            if not np.all(np.isfinite(v)):
-                raise InputError(f"{what} has NaN or inf", self._gt_path)
-            pose = check_pose(make_pose(quat_to_rotmat(v[3:]), v[:3]), self._gt_path, what)
-        return color, depth, pose
+        return color, depth, self.pose(e)
+
+    def pose(self, e: Entry) -> np.ndarray | None:
+        if e.pose is None:
+            return None
+        line, v = e.pose
+        if not np.all(np.isfinite(v)):
+            return None
+        return ground_truth_pose(make_pose(quat_to_rotmat(v[3:]), v[:3]), self._gt_path, f"line {line}: pose")
 
 
 # ------------------------------------------------------------------------------------------ 7-Scenes
@@ -363,7 +371,10 @@ class SevenScenesSource(Source):
         _check_native(color, self.intrinsics, e.color)
         depth = read_depth_png(e.depth, 1000.0, invalid=(0, 65535))
         check_same_size(color, depth, e.depth)
-        return color, depth, read_pose_file(e.pose) if self.has_poses else None
+        return color, depth, self.pose(e)
+
+    def pose(self, e: Entry) -> np.ndarray | None:
+        return read_pose_file(e.pose) if self.has_poses else None
 
 
 # ------------------------------------------------------------------------------------------ ScanNet
@@ -400,7 +411,10 @@ class ScanNetSource(Source):
         depth = read_depth_png(e.depth, 1000.0)
         _check_native(depth, self.intrinsics, e.depth)
         color = resize_color(read_color(e.color), depth.shape[1], depth.shape[0])
-        return color, depth, read_pose_file(e.pose) if self.has_poses else None
+        return color, depth, self.pose(e)
+
+    def pose(self, e: Entry) -> np.ndarray | None:
+        return read_pose_file(e.pose) if self.has_poses else None
 
 
 FILE_LAYOUTS = {"replica": ReplicaSource, "tum": TumSource, "7scenes": SevenScenesSource, "scannet": ScanNetSource}

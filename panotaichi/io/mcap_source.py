@@ -29,7 +29,7 @@ from panotaichi.errors import InputError
 from panotaichi.geometry import make_pose, quat_to_rotmat
 from panotaichi.io import cdr
 from panotaichi.io.cdr import Calibration, CompressedImage, Pose, RawImage
-from panotaichi.io.images import check_pose, resize_color
+from panotaichi.io.images import ground_truth_pose, resize_color
 from panotaichi.io.layouts import Entry, Source, nearest_index
 from panotaichi.types import Intrinsics
 
@@ -282,14 +282,15 @@ class McapSource(Source):
                              f"{self.intrinsics.width}x{self.intrinsics.height}", self.path)
         # A colour camera larger than the depth (as on ScanNet) is resized to the depth's size.
         color = resize_color(color, depth.shape[1], depth.shape[0])
-        pose = None
+        return color, depth, self.pose(e)
+
+    def pose(self, e: Entry) -> np.ndarray | None:
         if isinstance(e.pose, Exception):
             raise InputError(f"{e.name}: pose message on {self.pose_topic} does not decode: {e.pose}", self.path)
-        if e.pose is not None:
-            T = make_pose(quat_to_rotmat(e.pose.orientation), e.pose.position) \
-                if np.all(np.isfinite(e.pose.orientation)) else np.full((4, 4), np.nan)
-            pose = check_pose(T, self.path, f"{e.name}: pose on {self.pose_topic}")
-        return color, depth, pose
+        if e.pose is None or not np.all(np.isfinite(e.pose.orientation)):
+            return None
+        T = make_pose(quat_to_rotmat(e.pose.orientation), e.pose.position)
+        return ground_truth_pose(T, self.path, f"{e.name}: pose on {self.pose_topic}")
 
     def close(self) -> None:
         self._file.close()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+from typing import NamedTuple
 
 import numpy as np
 
@@ -21,6 +22,11 @@ log = logging.getLogger(__name__)
 PRED_DIR = "panoptic_pred"
 GT_DIR = "panoptic_gt"
 MIN_SIDE = 8  # pixels: a smaller frame leaves the tracker too few to align
+
+
+class PoseCheck(NamedTuple):
+    lost: int  # frames whose ground truth is marked lost (NaN / inf): tracked, not scored
+    broken: int  # frames whose pose is not a rigid transform, skipped under skip_bad_frames
 
 
 def output_size(native: Intrinsics, cfg: ReaderConfig) -> tuple[int, int]:
@@ -165,6 +171,21 @@ class Scene:
                 "names_sha1": hashlib.sha1("\n".join(names).encode()).hexdigest()[:16],
                 "first_depth_sha1": hashlib.sha1(np.ascontiguousarray(depth).tobytes()).hexdigest()[:16],
                 "camera": [round(float(v), 3) for v in (K.fx, K.fy, K.cx, K.cy)], "size": [K.width, K.height]}
+
+    def check_poses(self) -> PoseCheck:
+        """Read every frame's ground-truth pose (no images decoded): how many are lost (not finite,
+        so those frames have no ground truth) and broken. A broken one raises its InputError
+        unless skip_bad_frames, which will skip that frame."""
+        lost = broken = 0
+        if self.has_poses:
+            for e in self.entries:
+                try:
+                    lost += self._src.pose(e) is None
+                except InputError:
+                    if not self.cfg.skip_bad_frames:
+                        raise
+                    broken += 1
+        return PoseCheck(lost, broken)
 
     def _first_depth(self) -> np.ndarray:
         """The native depth of the first frame that decodes among the first few (a bad frame 0
