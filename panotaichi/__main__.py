@@ -1,3 +1,3 @@
-from panotaichi.cli import main
+from panotaichi.cli import entry
 
-raise SystemExit(main())
+raise SystemExit(entry())

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import pkgutil
+import signal
 import sys
 
 import panotaichi.commands as commands
@@ -42,5 +43,14 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def entry() -> int:
+    """The `panotaichi` command: main(), then deaf to Ctrl-C and SIGTERM while the interpreter
+    shuts down (a signal then would interrupt the native libraries' exit handlers and abort)."""
+    code = main()
+    for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(s, signal.SIG_IGN)
+    return code
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(entry())

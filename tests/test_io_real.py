@@ -97,3 +97,52 @@ def test_resize_real_frame_keeps_geometry():
     first, last = scene.frame(0), scene.frame(3)
     assert first.color.shape == (170, 300, 3) and first.depth.shape == (170, 300)
     assert reprojection_error(first, last) < 0.02
+
+
+def _tum_list(path):
+    return [ln.split() for ln in path.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+
+
+def test_tum_fr1_xyz():
+    """TUM's own conventions: 5000 depth units per metre, colour and depth associated by time,
+    the motion-capture pose nearest in time, the Freiburg 1 camera from the folder name."""
+    root = require_shared("tum-fr1-xyz-0037")
+    assert detect_layout(root) == "tum"
+    scene = open_scene(root, ReaderConfig())
+    assert len(scene) == 37 and scene.has_poses
+    K = scene.intrinsics
+    assert (K.fx, K.fy, K.cx, K.cy, K.width, K.height) == (517.3, 516.5, 318.6, 255.3, 640, 480)
+    rgb, gt = _tum_list(root / "rgb.txt"), _tum_list(root / "groundtruth.txt")
+    f0, f20 = scene.frame(0), scene.frame(20)
+    assert f0.name == rgb[0][1].split("/")[-1].removesuffix(".png") and abs(f0.timestamp - float(rgb[0][0])) < 1e-6
+    valid = f0.depth[f0.depth > 0]
+    assert 0.5 < np.median(valid) < 3.0 and valid.max() < 8.0  # metres at 5000 units per metre
+    t_gt = np.array([float(r[0]) for r in gt])
+    nearest = gt[int(np.argmin(np.abs(t_gt - f0.timestamp)))]
+    assert np.allclose(f0.pose_gt[:3, 3], [float(v) for v in nearest[1:4]])
+    # The motion-capture poses carry the depth of one frame onto another 25 cm away (0.8% off;
+    # 9% with the poses inverted).
+    assert reprojection_error(f0, f20) < 0.03
+
+
+@pytest.mark.parametrize("frames", [10, pytest.param(37, marks=pytest.mark.slow)])
+def test_tum_fr1_xyz_short_run(tmp_path, frames):
+    """`stream` on the real TUM frames, geometry only, at 160x120 on the CPU budget for real data
+    (37 frames: ATE 0.85 cm on the 2-core machine)."""
+    from panotaichi.cli import main
+    from panotaichi.eval.metrics import ate_rmse
+    from panotaichi.geometry import read_tum_trajectory
+    from tests.conftest import ROOT
+
+    root = require_shared("tum-fr1-xyz-0037")
+    run_dir = tmp_path / "r"
+    assert main(["stream", str(root), "--out", str(run_dir), "--max-frames", str(frames), "--size", "160x120",
+                 "--no-panoptic", "--no-progress",
+                 "--arch", "cpu", "--config", str(ROOT / "configs" / "cpu-fast-real.toml")]) == 0
+    stamps, poses = read_tum_trajectory(run_dir / "trajectory.txt")
+    scene = open_scene(root, ReaderConfig())
+    assert np.allclose(stamps, [e.timestamp for e in scene.entries[:frames]])
+    gt = np.array([scene.frame(i).pose_gt[:3, 3] for i in range(frames)])
+    ate = ate_rmse(poses[:, :3, 3], gt)
+    print(f"TUM fr1/xyz, {frames} frames at 160x120: ATE {ate * 100:.2f} cm")
+    assert ate < 0.03

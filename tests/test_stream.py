@@ -17,6 +17,8 @@ import pytest
 import rerun_bindings
 
 from panotaichi.cli import main
+from panotaichi.eval.metrics import ate_rmse
+from panotaichi.io import open_scene
 from panotaichi.geometry import read_tum_trajectory
 from panotaichi.pipeline.checkpoint import load_checkpoint
 from panotaichi.record.readback import RrdContents, rerun_cli, verify_rrd
@@ -75,6 +77,69 @@ def test_signal_to_subprocess_then_resume(scene, tmp_path, sig, code, said):
     assert sorted(rrd.poses()) == list(range(14))
     assert rrd.frames(f"{IMG}/render/rgb", "EncodedImage:blob") == set(range(14))
     assert json.loads((run_dir / "metrics.json").read_text())["frames_this_session"] == 14 - k
+
+
+def test_ctrl_c_again_while_exiting_still_exits_130(scene, tmp_path):
+    run_dir = tmp_path / "r"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([sys.executable, "-m", "panotaichi", "stream", str(scene), "--out", str(run_dir),
+                             "--no-panoptic", *FAST], stderr=subprocess.PIPE, text=True, env=env)
+    traj, deadline = run_dir / "trajectory.txt", time.time() + 120
+    while time.time() < deadline and not (traj.is_file() and traj.read_text().count("\n") >= 2):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    said = []
+    for line in proc.stderr:  # the command has finished once it says so; the interpreter then exits
+        said.append(line)
+        if "interrupted;" in line:
+            break
+    while proc.poll() is None:  # Ctrl-C pressed again and again while it exits
+        proc.send_signal(signal.SIGINT)
+        time.sleep(0.05)
+    said.append(proc.stderr.read())
+    assert proc.wait(timeout=60) == 130, "".join(said)[-2000:]
+
+
+def _stream_until(scene, run_dir, frames: int, *args) -> None:
+    """A `stream` subprocess SIGKILLed once its trajectory holds `frames` poses (it may hold more)."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([sys.executable, "-m", "panotaichi", "stream", str(scene), *args, *FAST],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+    traj, deadline = run_dir / "trajectory.txt", time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if traj.is_file() and len(traj.read_text().splitlines()) >= frames:
+            break
+        time.sleep(0.02)
+    assert proc.poll() is None, f"stream ended before the kill: {proc.stderr.read()[-2000:]}"
+    proc.kill()
+    proc.communicate(timeout=60)
+
+
+def test_killed_again_and_again_then_resumed_equals_one_run(scene, tmp_path):
+    """SIGKILL at random frames, three times, each followed by --resume: the run ends with every
+    frame once in the trajectory and the recording, and the poses of an uninterrupted run."""
+    every = ["--no-panoptic", "--sequential", "--set", "pipeline.checkpoint_every=3"]  # sequential: repeatable
+    assert main(["stream", str(scene), "--out", str(tmp_path / "whole"), *every, *FAST]) == 0
+    _, whole = read_tum_trajectory(tmp_path / "whole" / "trajectory.txt")
+    run_dir, rng = tmp_path / "r", np.random.default_rng(5)  # kills after 2 (before the first checkpoint), 8, 10
+    kills = np.sort(rng.choice(np.arange(2, 13), size=3, replace=False))
+    for i, at in enumerate(kills):
+        _stream_until(scene, run_dir, int(at), *(["--resume"] if i else ["--out"]), str(run_dir), *every)
+    assert main(["stream", str(scene), "--resume", str(run_dir), *every, *FAST]) == 0
+    stamps, poses = read_tum_trajectory(run_dir / "trajectory.txt")
+    assert np.array_equal(stamps, np.arange(14))
+    with open_scene(scene) as sc:
+        gt = np.array([f.pose_gt[:3, 3] for f in sc])
+    ate_whole, ate = ate_rmse(whole[:, :3, 3], gt), ate_rmse(poses[:, :3, 3], gt)
+    print(f"kills after {kills} frames: ATE {ate * 100:.2f} cm, uninterrupted {ate_whole * 100:.2f} cm")
+    assert ate < ate_whole + 0.005
+    ok, out = verify_rrd(run_dir / "recording.rrd")
+    assert ok, out
+    rrd = RrdContents(run_dir / "recording.rrd")
+    logged = rrd.rows["world/camera"]["Transform3D:translation"]
+    assert sorted(logged) == list(range(14)) and all(len(v) == 1 for v in logged.values()), \
+        {k: len(v) for k, v in logged.items()}
+    assert not list(run_dir.glob("recording.part*.rrd"))
 
 
 def test_failing_stage_exits_nonzero_with_outputs(scene, tmp_path, capsys):
@@ -180,6 +245,21 @@ def test_resume_of_a_run_killed_before_its_first_checkpoint_starts_over(scene, t
     assert "starting it over from frame 0" in capsys.readouterr().err
     assert _frames_in(run_dir) == 4 and (run_dir / "checkpoint.pt").is_file()
     assert rerun_bindings.check_for_rrd_footer(str(rrd)) and sorted(RrdContents(rrd).poses()) == list(range(4))
+
+
+def test_force_starts_a_run_over_and_leaves_other_files(scene, tmp_path, capsys):
+    run_dir = tmp_path / "r"
+    assert main(["stream", str(scene), "--out", str(run_dir), "--max-frames", "3", "--no-panoptic", *FAST]) == 0
+    (run_dir / "checkpoint.pt").unlink()  # as a kill before the first checkpoint leaves it
+    (run_dir / "notes.txt").write_text("mine")
+    assert main(["stream", str(scene), "--out", str(run_dir), "--max-frames", "2", "--no-panoptic", *FAST]) == 2
+    assert "--force to start it over" in capsys.readouterr().err
+    assert main(["stream", str(scene), "--resume", str(run_dir), "--force", *FAST]) == 2
+    assert main(["stream", str(scene), "--out", str(run_dir), "--max-frames", "2", "--no-panoptic", "--force",
+                 *FAST]) == 0
+    assert _frames_in(run_dir) == 2 and (run_dir / "notes.txt").read_text() == "mine"
+    assert sorted(RrdContents(run_dir / "recording.rrd").poses()) == [0, 1]
+    assert len(list((run_dir / "renders").glob("*"))) == 2 * 2  # the first run's third frame is gone
 
 
 def test_arch_without_such_a_device_is_one_line(scene, tmp_path):

@@ -54,6 +54,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--resume", metavar="RUN", default=None,
                    help="continue the run in RUN from its last checkpoint (its config.toml is the base config; "
                         "the trajectory continues)")
+    p.add_argument("--force", action="store_true",
+                   help="with --out: start over in a folder that holds a run, deleting that run's files "
+                        "(nothing else in the folder)")
     p.add_argument("--gt-poses", action="store_true",
                    help="map at the dataset's ground-truth poses instead of tracking (tracking.use_gt_poses)")
     p.add_argument("--no-panoptic", action="store_true",
@@ -145,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         with sigterm_as_interrupt():
             metrics = run_pipeline(args.dataset, cfg, run_dir, resume=bool(args.resume), evaluate=args.eval,
-                                   progress=not args.no_progress)
+                                   progress=not args.no_progress, force=args.force)
     except StageError as e:
         if isinstance(e.error, UserError):
             raise e.error from None  # a user error raised inside a stage: one line, no traceback

@@ -10,18 +10,16 @@
     RUN/panoptic/        the final map's panoptic labels at the same frames (COCO panoptic)
     RUN/metrics.json     timings, frames/s, Gaussians; with `evaluate`, the eval report
 
-`--resume RUN` loads the checkpoint, reopens the scene after the last frame done and continues
-the trajectory; the previous recording is kept as `recording.partK.rrd` and merged back into
-`recording.rrd` at the end.
+`--resume RUN` loads the checkpoint, reopens the scene after the last frame it holds and
+continues the trajectory; the previous recording, cut back to the frames the checkpoint holds, is
+kept as `recording.partK.rrd` and merged back into `recording.rrd` at the end (record/parts.py).
 """
 
 from __future__ import annotations
 
 import errno
 import json
-import os
 import shutil
-import subprocess
 import sys
 import threading
 import time
@@ -44,7 +42,8 @@ from panotaichi.pipeline.signals import Terminated, shielded
 from panotaichi.pipeline.stages import (LiftingStage, MapClock, MappingStage, RecordingStage, SegmentationStage,
                                        TrackingStage, Trajectory, to_numpy)
 from panotaichi.record.mcap_writer import McapRecorder
-from panotaichi.record.readback import has_footer, rerun_cli
+from panotaichi.record.parts import merge_parts, set_aside
+from panotaichi.record.readback import has_footer
 from panotaichi.record.rerun_recorder import RerunRecorder
 
 RRD = "recording.rrd"
@@ -78,23 +77,6 @@ def _say(msg: str) -> None:
     tqdm.write(msg, file=sys.stderr)
 
 
-def _merge_parts(run_dir: Path) -> None:
-    """Fold recording.partK.rrd (earlier segments of a resumed run) into recording.rrd."""
-    parts = sorted(run_dir.glob("recording.part*.rrd"))
-    if not parts:
-        return
-    merged = run_dir / "recording.merged.rrd"
-    p = subprocess.run([*rerun_cli(), "rrd", "merge", *map(str, parts), str(run_dir / RRD), "-o", str(merged)],
-                       capture_output=True, text=True)
-    if p.returncode == 0 and merged.is_file():
-        os.replace(merged, run_dir / RRD)
-        for part in parts:
-            part.unlink()
-    else:
-        _say(f"warning: could not merge the resumed recording parts ({p.stderr.strip()[-200:]}); "
-             f"open them together: rerun {run_dir}/recording*.rrd")
-
-
 def _check_writable(path: Path, what: str) -> None:
     """UserError unless a file can be created at `path` (its folder exists and takes writes)."""
     folder = path.parent if str(path.parent) else Path(".")
@@ -117,6 +99,27 @@ def _make_run_dir(run_dir: Path) -> None:
     except OSError as e:
         raise UserError(f"cannot create the run folder ({e.strerror or e})", run_dir) from None
     _check_writable(run_dir / "config.toml", "the run folder")
+
+
+RUN_FILES = ("config.toml", "scene.json", "trajectory.txt", "checkpoint.pt", "map.ply", "metrics.json")
+RUN_FOLDERS = ("renders", "panoptic", "panoptic_pred")
+
+
+def _holds_a_run(run_dir: Path) -> bool:
+    return any((run_dir / name).exists() for name in (RRD, "checkpoint.pt", "scene.json"))
+
+
+def _clear_run(run_dir: Path) -> None:
+    """Delete the files a run writes in run_dir (--force); anything else there stays."""
+    if not _holds_a_run(run_dir):
+        return
+    try:
+        for path in [*(run_dir / f for f in RUN_FILES), *run_dir.glob("recording*.rrd")]:
+            path.unlink(missing_ok=True)
+        for sub in RUN_FOLDERS:
+            shutil.rmtree(run_dir / sub, ignore_errors=True)
+    except OSError as e:
+        raise UserError(f"--force: cannot delete the run there ({e.strerror or e})", run_dir) from None
 
 
 def _resume_point(run_dir: Path) -> dict | None:
@@ -143,21 +146,24 @@ def _offset_frames(scene, offset: int):
 
 def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool = False, evaluate: bool = False,
         core_factory=default_core, lifter_factory=default_lifter, labeler_factory=default_labeler,
-        progress: bool = True) -> dict:
+        progress: bool = True, force: bool = False) -> dict:
     """Run SLAM on the scene into run_dir; returns metrics.json's contents.
 
     Raises StageError when a stage fails and KeyboardInterrupt on Ctrl-C, after writing what
-    was done so far. `core_factory(cfg, intrinsics)` and `lifter_factory(cfg, intrinsics,
+    was done so far. `force` starts over in a folder that holds a run. `core_factory(cfg, intrinsics)` and `lifter_factory(cfg, intrinsics,
     categories, gmap) -> (lifter or None, reason)` and `labeler_factory(cfg)` (with
     `segment.segmenter` set) build the stage objects.
     """
     run_dir = Path(run_dir)
     fail_at = parse_fail_at(cfg.pipeline.fail_at)
     ck = None
+    if resume and force:
+        raise UserError("--resume continues a run and --force starts it over: pass one of them", run_dir)
     if resume:
         ck = _resume_point(run_dir)
-    elif (run_dir / RRD).exists() or (run_dir / "checkpoint.pt").exists():
-        raise UserError("holds a run already: pass --resume to continue it, or another --out", run_dir)
+    elif _holds_a_run(run_dir) and not force:
+        raise UserError("holds a run already: pass --resume to continue it, --force to start it over, "
+                        "or another --out", run_dir)
     segmenting = bool(cfg.segment.segmenter) and cfg.panoptic.enabled
     labeler = labeler_factory(cfg) if segmenting else None
     reads_labels = cfg.panoptic.enabled and not segmenting
@@ -171,6 +177,8 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
         check_resume(run_dir, record_of_scene)
     if cfg.record.mcap:
         _check_writable(Path(cfg.record.mcap), "--mcap")
+    if force:
+        _clear_run(run_dir)
     _make_run_dir(run_dir)
     rows = ck["rows"] if ck else []
     offset = rows[-1][0] + 1 if rows else 0
@@ -195,9 +203,8 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
     save_config(cfg, run_dir / "config.toml")
     write_record(run_dir, record_of_scene)
 
-    if resume and (run_dir / RRD).exists():
-        k = len(list(run_dir.glob("recording.part*.rrd")))
-        os.replace(run_dir / RRD, run_dir / f"recording.part{k}.rrd")
+    if ck is not None:
+        set_aside(run_dir, offset, ck["recording_id"])
     recorder = RerunRecorder(run_dir / RRD, intrinsics, categories, cfg.record,
                              recording_id=ck["recording_id"] if ck else None, has_gt=has_gt)
     trajectory = Trajectory(run_dir / "trajectory.txt", rows)
@@ -225,6 +232,7 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
         return skipped0 + (scene.skipped if scene is not None else 0)
 
     def checkpoint() -> None:
+        recorder.flush()
         save_checkpoint(run_dir, core, lifter, trajectory.rows, recorder.recording_id, skipped())
 
     every = max(cfg.pipeline.checkpoint_every, 0)
@@ -363,7 +371,9 @@ def _finish(parts: _Parts, outcome: _Outcome, checkpoint, progress: bool) -> dic
         failed.append(f"{RRD} (cut short)")
     if parts.mcap is not None:
         attempt("the MCAP", parts.mcap.close)
-    _merge_parts(run_dir)
+    merge_warning = merge_parts(run_dir)
+    if merge_warning:
+        _say(f"warning: {merge_warning}")
     if failed:
         metrics["write_failures"] = failed
         metrics["disk_full"] = disk_full or _low_on_space(run_dir)

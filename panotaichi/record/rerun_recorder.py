@@ -208,6 +208,14 @@ class RerunRecorder:
         """A line in the event log at the current frame (call from the recording thread)."""
         self.rec.log("events", rr.TextLog(text, level=LEVELS.get(level, rr.TextLogLevel.INFO)))
 
+    def flush(self) -> None:
+        """Hand everything logged so far to the file, so that the frames a checkpoint holds are on
+        disk should the process be killed; a sink that does not answer is left for close() to report."""
+        try:
+            self.rec.flush(timeout_sec=5.0)
+        except RuntimeError:
+            pass
+
     def close(self) -> None:
         """Flush everything and write the footer; safe to call twice."""
         if self._closed:
