@@ -187,3 +187,15 @@ def test_frames_too_small(replica, opts, match):
 
     with pytest.raises(ConfigError, match=match):
         open_scene(replica, ReaderConfig(**opts))
+
+
+def test_blank_depth_frame_is_a_bad_frame(replica):
+    """An all-zero depth image (a sensor dropout) would be tracked on colour alone, silently off."""
+    path = replica / "results" / "depth000002.png"
+    cv2.imwrite(str(path), np.zeros((24, 32), np.uint16))
+    assert _frame_error(replica) == f"{path}: the depth of frame000002 is valid at 0.0% of its pixels " \
+                                    "(a blank frame); --skip-bad-frames passes over such frames"
+    from panotaichi.config import ReaderConfig
+
+    scene = open_scene(replica, ReaderConfig(skip_bad_frames=True))
+    assert [f.index for f in scene] == [0, 1, 3] and scene.skipped == 1

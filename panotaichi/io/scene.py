@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -22,6 +23,16 @@ log = logging.getLogger(__name__)
 PRED_DIR = "panoptic_pred"
 GT_DIR = "panoptic_gt"
 MIN_SIDE = 8  # pixels: a smaller frame leaves the tracker too few to align
+
+
+MIN_VALID_DEPTH = 0.005  # of the pixels: below it a frame cannot be tracked or mapped (a blank sensor frame)
+
+
+def _check_depth_coverage(depth: np.ndarray, e: Entry, root: Path) -> None:
+    valid = float(np.count_nonzero(depth > 0)) / max(depth.size, 1)
+    if valid < MIN_VALID_DEPTH:
+        raise InputError(f"the depth of {e.name} is valid at {valid:.1%} of its pixels (a blank frame); "
+                         f"--skip-bad-frames passes over such frames", e.depth if isinstance(e.depth, Path) else root)
 
 
 class PoseCheck(NamedTuple):
@@ -130,6 +141,7 @@ class Scene:
             raise IndexError(f"frame {i} out of range (scene has {len(self.entries)})")
         e = self.entries[i]
         stored, depth_native, pose = self._src.load(e)
+        _check_depth_coverage(depth_native, e, self.root)
         native = (stored.shape[1], stored.shape[0])
         cam = self._src.color_camera
         color = stored if cam is None else register_color(stored, depth_native, self.native_intrinsics, cam)
