@@ -32,6 +32,7 @@ class ReaderConfig:
     max_frames: int = 0  # 0 = all
     size: str = ""  # "WxH" to resize; empty = native
     scale: float = 1.0  # alternative to size
+    max_width: int = 0  # without size / scale: wider frames are resized down to this width, aspect kept; 0 = any
     skip_bad_frames: bool = False
     prefetch: int = 4  # frames decoded ahead in the background
     replica_center_fix: bool = False  # cx,cy -= 0.5 (see shared/data/README.md)
@@ -109,6 +110,7 @@ class PanopticConfig:
     iterations: int = 30  # per lifting call after the warm-up
     no_object_weight: float = 0.1  # CE weight of the no-object class (MaskFormer's eos_coef)
     sample_pixels: int = 4096  # labelled pixels drawn per iteration for matching cost and loss
+    train_scale: float = 1.0  # training renders the semantic layer at this fraction of the frame size
     min_target_pixels: int = 16  # smaller target segments are ignored
     lr_sem_radius: float = 1e-3
     lr_sem_opacity: float = 5e-2
@@ -153,6 +155,7 @@ class PipelineConfig:
 class RecordConfig:
     enabled: bool = True
     map_points_every: int = 10  # frames
+    renders_every: int = 1  # frames: the map's colour, depth and panoptic renders (the inputs go every frame)
     spawn: bool = False
     connect: str = ""  # address of a running viewer; empty = none
     mcap: str = ""  # also write an MCAP here
@@ -232,6 +235,39 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 }
 
 
+# The budgets `stream --budget` chooses between (auto: cpu when Taichi runs on the CPU), a layer
+# between the dataset preset and --config. "paper" is the presets' settings as they are. "cpu"
+# is what two cores run near online: frames at most 320 px wide, a quarter to a sixth of SplaTAM's
+# iterations (the figures are in docs/PERFORMANCE.md), the map's renders recorded every 5th frame; on
+# real sensor data, more tracking iterations with a loss led by depth (configs/cpu-fast-real.toml
+# says why).
+REAL_LAYOUTS = ("tum", "7scenes", "scannet", "mcap")
+BUDGETS = ("auto", "paper", "cpu")
+_CPU_BUDGET: dict[str, dict[str, Any]] = {
+    "reader": {"max_width": 320},
+    "tracking": {"iterations": 18, "coarse_iterations": 12},
+    "mapping": {"iterations": 8},
+    "record": {"renders_every": 5},
+}
+_CPU_BUDGET_REAL: dict[str, dict[str, Any]] = {
+    "tracking": {"iterations": 40, "coarse_iterations": 24, "color_weight": 0.1},
+    "mapping": {"iterations": 20},
+}
+
+
+def budget_overrides(budget: str, layout: str | None) -> dict[str, dict[str, Any]]:
+    """The overrides of a resolved budget ("paper" or "cpu") for a scene layout."""
+    if budget not in BUDGETS[1:]:
+        raise ConfigError(f"budget {budget!r}: expected one of {', '.join(BUDGETS[1:])}")
+    if budget == "paper":
+        return {}
+    out = {sec: dict(values) for sec, values in _CPU_BUDGET.items()}
+    if layout in REAL_LAYOUTS:
+        for sec, values in _CPU_BUDGET_REAL.items():
+            out.setdefault(sec, {}).update(values)
+    return out
+
+
 def _coerce(value: Any, like: Any, where: str) -> Any:
     """Convert a TOML or command-line value to the type of the default `like`."""
     try:
@@ -291,7 +327,7 @@ def parse_set(items: list[str]) -> dict[str, dict[str, str]]:
 # Counts that must be at least 1 (every other integer field must be at least 0).
 AT_LEAST_ONE = {"reader.stride", "mapping.keyframe_every", "mapping.window", "panoptic.num_regions",
                 "panoptic.hidden", "stl.frames", "pipeline.queue_size", "eval.eval_every", "eval.id_gap",
-                "tracking.coarse_factor", "segment.image_size"}
+                "tracking.coarse_factor", "segment.image_size", "record.renders_every"}
 FRACTIONS = {"segment.confidence", "segment.iou", "panoptic.confidence_threshold", "map.init_opacity"}
 
 
@@ -312,11 +348,13 @@ def validate(cfg: Config) -> Config:
 
 
 def load_config(path: str | Path | None = None, preset: str | None = None,
-                overrides: dict[str, dict[str, Any]] | None = None) -> Config:
-    """Defaults <- preset <- TOML file <- overrides."""
+                overrides: dict[str, dict[str, Any]] | None = None, budget: str = "paper") -> Config:
+    """Defaults <- preset <- budget ("paper": none, "cpu") <- TOML file <- overrides."""
     cfg = Config()
     if preset:
         cfg = apply_overrides(cfg, PRESETS.get(preset, {}), f"preset {preset}")
+    if budget != "paper":
+        cfg = apply_overrides(cfg, budget_overrides(budget, preset), f"budget {budget}")
     if path:
         p = Path(path)
         if not p.is_file():

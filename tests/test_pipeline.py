@@ -345,3 +345,13 @@ def test_bad_frame_without_skipping_keeps_the_frames_before_it(scene, tmp_path, 
     assert len(stamps) == 3
     m = json.loads((tmp_path / "r" / "metrics.json").read_text())
     assert m["status"] == "failed" and m["frames"] == 3
+
+
+def test_renders_recorded_every_kth_frame_inputs_every_frame(scene, tmp_path):
+    core_f, lift_f = factories()
+    run(scene, config(record__renders_every=3), tmp_path / "r", core_factory=core_f, lifter_factory=lift_f,
+        progress=False)
+    rrd = RrdContents(tmp_path / "r" / "recording.rrd")
+    assert rrd.frames(f"{IMG}/render/rgb", "EncodedImage:blob") == {0, 3, 6}
+    assert rrd.frames(f"{IMG}/render/semantic", "SegmentationImage:buffer") == {0, 3, 6}
+    assert rrd.frames(f"{IMG}/input/rgb", "EncodedImage:blob") == set(range(N)) and sorted(rrd.poses()) == list(range(N))

@@ -27,7 +27,7 @@ from tests.conftest import ROOT
 from tests.test_pipeline_fakes import tiny_scene
 
 FAST = ["--arch", "cpu", "--no-progress", "--set", "tracking.iterations=4", "--set", "mapping.iterations=4",
-        "--set", "mapping.window=2"]
+        "--set", "mapping.window=2", "--set", "record.renders_every=1"]
 
 
 @pytest.fixture(scope="module")
@@ -230,6 +230,46 @@ def test_options_map_to_config(scene, tmp_path):
     assert cfg.record.connect == "127.0.0.1:9876" and cfg.record.mcap == "x.mcap" and cfg.eval.eval_every == 3
     assert cfg.reader.size == "32x24" and cfg.pipeline.queue_size == 5
     assert cfg.mapping.iterations == PRESETS["replica"]["mapping"]["iterations"]  # the detected layout's preset
+
+
+def test_cpu_budget_below_config_and_options(tmp_path):
+    """The CPU budget caps the width and the iterations; --size, --config and --set still win."""
+    from panotaichi.cli import build_parser
+    from panotaichi.commands.stream import build_config
+    from panotaichi.io import open_scene
+
+    wide = tiny_scene(tmp_path / "wide", frames=2, size="640x480")
+    parse = build_parser().parse_args
+    cpu = build_config(parse(["stream", str(wide)]), budget="cpu")
+    assert (cpu.tracking.iterations, cpu.mapping.iterations, cpu.record.renders_every) == (18, 8, 5)
+    with open_scene(wide, cpu.reader) as s:
+        assert (s.intrinsics.width, s.intrinsics.height) == (320, 240)
+    paper = build_config(parse(["stream", str(wide)]), budget="paper")
+    assert paper.tracking.iterations == 40 and paper.reader.max_width == 0
+    (tmp_path / "mine.toml").write_text("[tracking]\niterations = 25\n")
+    mine = build_config(parse(["stream", str(wide), "--config", str(tmp_path / "mine.toml"), "--size", "160x120",
+                               "--set", "mapping.iterations=3"]), budget="cpu")
+    assert (mine.tracking.iterations, mine.mapping.iterations) == (25, 3)
+    with open_scene(wide, mine.reader) as s:
+        assert (s.intrinsics.width, s.intrinsics.height) == (160, 120)
+    from tests.test_io import make_frames, write_7scenes
+
+    seven = write_7scenes(tmp_path / "seven", make_frames(2))
+    real = build_config(parse(["stream", str(seven)]), budget="cpu")  # sensor data: more tracking, led by depth
+    assert (real.tracking.iterations, real.tracking.color_weight, real.mapping.iterations) == (40, 0.1, 20)
+
+
+def test_stream_says_which_budget_it_chose(scene, tmp_path, capsys):
+    assert main(["stream", str(scene), "--out", str(tmp_path / "r"), "--max-frames", "2", "--no-panoptic",
+                 *FAST]) == 0
+    err = capsys.readouterr().err
+    assert "budget cpu (chosen for the CPU): 40x30 frames, 4 tracking / 4 mapping iterations" in err
+    assert "--budget paper" in err
+    assert main(["stream", str(scene), "--out", str(tmp_path / "p"), "--max-frames", "2", "--no-panoptic",
+                 "--budget", "paper", *FAST]) == 0
+    assert "budget paper (asked for)" in capsys.readouterr().err
+    saved = (tmp_path / "r" / "config.toml").read_text()
+    assert "renders_every = 1" in saved and "max_width = 320" in saved  # --set over the budget's 5
 
 
 def test_resume_of_a_run_killed_before_its_first_checkpoint_starts_over(scene, tmp_path, capsys):

@@ -38,7 +38,7 @@ def add_config_options(p: argparse.ArgumentParser) -> None:
                    help="override one config field, e.g. --set tracking.iterations=100 (repeatable)")
 
 
-def config_from_args(args: argparse.Namespace, preset: str | None = None) -> Config:
+def config_from_args(args: argparse.Namespace, preset: str | None = None, budget: str = "paper") -> Config:
     """Build the Config from --config, --set and the dedicated options that are present."""
     over = parse_set(getattr(args, "set", []) or [])
     dedicated = {
@@ -57,4 +57,4 @@ def config_from_args(args: argparse.Namespace, preset: str | None = None) -> Con
         for k, v in values.items():
             if v is not None:
                 over.setdefault(sec, {})[k] = v
-    return load_config(getattr(args, "config", None), preset=preset, overrides=over)
+    return load_config(getattr(args, "config", None), preset=preset, overrides=over, budget=budget)

@@ -11,7 +11,7 @@ import traceback
 from pathlib import Path
 
 from panotaichi.commands._common import add_backend_options, add_config_options, add_reader_options, config_from_args
-from panotaichi.config import Config, apply_overrides
+from panotaichi.config import BUDGETS, Config, apply_overrides
 from panotaichi.errors import UserError
 
 DESCRIPTION = """\
@@ -81,6 +81,11 @@ def add_parser(subparsers) -> None:
                    help="score the run against the scene's ground truth at the end (merged into metrics.json)")
     p.add_argument("--eval-every", type=int, default=None, metavar="N",
                    help="render panoptic/ and renders/ (and score) every N-th frame only (default: every frame)")
+    p.add_argument("--budget", choices=BUDGETS, default="auto",
+                   help="iterations and frame size: cpu (frames at most 320 px wide, a quarter to a sixth of "
+                        "SplaTAM's iterations; near online on two cores) or paper (the dataset preset's, "
+                        "SplaTAM's); auto: cpu when Taichi runs on the CPU (default: auto). --config and "
+                        "--set apply on top")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_backend_options(p)
     add_reader_options(p)
@@ -88,8 +93,9 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def build_config(args: argparse.Namespace) -> Config:
-    """The run's Config from the preset of the detected layout, --config / --set and the options."""
+def build_config(args: argparse.Namespace, budget: str = "paper") -> Config:
+    """The run's Config from the preset of the detected layout, the budget, --config / --set and
+    the options."""
     from panotaichi.io import detect_layout
 
     if args.resume and not args.config:
@@ -97,7 +103,7 @@ def build_config(args: argparse.Namespace) -> Config:
         if not any(item.startswith("pipeline.fail_at=") for item in args.set):
             args.set = [*args.set, "pipeline.fail_at="]  # the test hook of the first session stays there
     preset = args.format if args.format not in (None, "auto") else detect_layout(args.dataset)
-    cfg = config_from_args(args, preset=preset)
+    cfg = config_from_args(args, preset=preset, budget=budget)
     over: dict[str, dict] = {}
     if args.gt_poses:
         over.setdefault("tracking", {})["use_gt_poses"] = True
@@ -118,6 +124,19 @@ def build_config(args: argparse.Namespace) -> Config:
     if args.eval_every is not None:
         over.setdefault("eval", {})["eval_every"] = args.eval_every
     return apply_overrides(cfg, over, "command line") if over else cfg
+
+
+def budget_line(budget: str, cfg: Config, args: argparse.Namespace) -> str:
+    """One line: the budget the run uses, what that means here, and how to change it."""
+    from panotaichi.io import open_scene
+
+    with open_scene(args.dataset, cfg.reader, pseudo_labels=False) as scene:
+        size = f"{scene.intrinsics.width}x{scene.intrinsics.height}"
+    t, m = cfg.tracking, cfg.mapping
+    chosen = "chosen for the CPU" if args.budget == "auto" and budget == "cpu" else "asked for"
+    other = "--budget paper for the paper's" if budget == "cpu" else "--budget cpu for two cores"
+    return (f"budget {budget} ({chosen}): {size} frames, {t.iterations} tracking / {m.iterations} mapping "
+            f"iterations per frame; {other}, --size / --config / --set to tune")
 
 
 def default_run_dir(dataset: str) -> Path:
@@ -145,6 +164,10 @@ def run(args: argparse.Namespace) -> int:
                         torch_threads=b.torch_threads, pin_workers=b.pin_workers)
     print(f"panotaichi stream: {args.dataset} -> {run_dir} (Taichi on {info.arch}: {info.device}; "
           f"{'sequential' if cfg.pipeline.sequential else 'threaded'})", file=sys.stderr)
+    if not args.resume:  # a resumed run keeps the settings in its config.toml
+        budget = args.budget if args.budget != "auto" else ("cpu" if info.arch == "cpu" else "paper")
+        cfg = build_config(args, budget)
+        print(budget_line(budget, cfg, args), file=sys.stderr)
     try:
         with sigterm_as_interrupt():
             metrics = run_pipeline(args.dataset, cfg, run_dir, resume=bool(args.resume), evaluate=args.eval,

@@ -41,7 +41,8 @@ class PoseCheck(NamedTuple):
 
 
 def output_size(native: Intrinsics, cfg: ReaderConfig) -> tuple[int, int]:
-    """(width, height) the frames are resized to: --size WxH, else --scale, else native."""
+    """(width, height) the frames are resized to: --size WxH, else --scale, else native down to
+    max_width."""
     if cfg.size:
         w, sep, h = cfg.size.lower().partition("x")
         try:
@@ -56,6 +57,8 @@ def output_size(native: Intrinsics, cfg: ReaderConfig) -> tuple[int, int]:
     if cfg.scale <= 0:
         raise ConfigError(f"--scale {cfg.scale}: must be positive")
     if cfg.scale == 1.0:
+        if 0 < cfg.max_width < native.width:
+            return cfg.max_width, max(MIN_SIDE, round(native.height * cfg.max_width / native.width))
         return native.width, native.height
     size = round(native.width * cfg.scale), round(native.height * cfg.scale)
     if min(size) < MIN_SIDE:

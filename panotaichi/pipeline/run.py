@@ -212,8 +212,7 @@ def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool
     mcap = McapRecorder(cfg.record.mcap, intrinsics) if cfg.record.mcap else None
     bar = tqdm(total=total, initial=offset, desc="stream", unit="frame", file=sys.stderr, disable=not progress,
                dynamic_ncols=True)
-    record = RecordingStage(core, lifter, trajectory, recorder, mcap, cfg.record.map_points_every,
-                            cfg.record.map_points_max, bar)
+    record = RecordingStage(core, lifter, trajectory, recorder, mcap, cfg.record, bar)
     stop = threading.Event()
     # Sequential runs map frame t before tracking t+1 anyway; threaded ones wait only without overlap.
     clock = MapClock(stop) if not (cfg.pipeline.overlap or cfg.pipeline.sequential) else None

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from panotaichi.atomic import replacing
+from panotaichi.config import RecordConfig
 from panotaichi.eval.metrics import ate_rmse, depth_l1, psnr
 from panotaichi.geometry import write_tum_trajectory
 from panotaichi.record.rerun_recorder import FrameLog, RerunRecorder
@@ -169,19 +170,21 @@ class Trajectory:
 
 
 class RecordingStage:
-    """Renders the map at the estimated pose, logs the frame, appends the trajectory."""
+    """Logs the frame, with the map rendered at its estimated pose every `renders_every`-th frame,
+    and appends the trajectory."""
 
     name = "recording"
 
     def __init__(self, core, lifter, trajectory: Trajectory, recorder: RerunRecorder | None,
-                 mcap=None, map_points_every: int = 10, map_points_max: int = 200_000, progress=None):
+                 mcap=None, cfg: RecordConfig = RecordConfig(), progress=None):
         self.core = core
         self.lifter = lifter
         self.trajectory = trajectory
         self.recorder = recorder
         self.mcap = mcap
-        self.map_points_every = max(0, map_points_every)
-        self.map_points_max = max(1, map_points_max)
+        self.map_points_every = max(0, cfg.map_points_every)
+        self.map_points_max = max(1, cfg.map_points_max)
+        self.renders_every = max(1, cfg.renders_every)
         self.progress = progress
         self.ate_pairs: list[tuple[np.ndarray, np.ndarray]] = []  # (estimated, true) positions (3,)
         self.seconds: dict[str, list[float]] = {}  # stage -> seconds per frame
@@ -191,11 +194,15 @@ class RecordingStage:
     def process(self, frame: Frame) -> Frame:
         t0 = time.perf_counter()
         pose = frame.extras["pose"]
-        out = self.core.render(pose, layers="color")
-        color = np.clip(to_numpy(out.color), 0.0, 1.0)
-        depth = to_numpy(out.depth)
-        gt_color = frame.color.astype(np.float32) / 255.0
-        scalars = {"quality/psnr": psnr(color, gt_color), "quality/depth_l1_cm": depth_l1(depth, frame.depth) * 100}
+        color = depth = panoptic = None
+        scalars = {}
+        if frame.index % self.renders_every == 0:
+            out = self.core.render(pose, layers="color")
+            color, depth = np.clip(to_numpy(out.color), 0.0, 1.0), to_numpy(out.depth)
+            scalars["quality/psnr"] = psnr(color, frame.color.astype(np.float32) / 255.0)
+            scalars["quality/depth_l1_cm"] = depth_l1(depth, frame.depth) * 100
+            if self.lifter is not None:
+                panoptic = self.lifter.render_panoptic(pose)
         tr, mp = frame.extras.get("track"), frame.extras.get("map")
         if tr is not None:
             scalars["tracking/loss"] = tr.loss
@@ -220,9 +227,6 @@ class RecordingStage:
                 est, gt = (np.array(x) for x in zip(*self.ate_pairs))
                 self.ate_cm = ate_rmse(est, gt) * 100.0
                 scalars["ate/ate_rmse_cm"] = self.ate_cm
-        panoptic = None
-        if self.lifter is not None:
-            panoptic = self.lifter.render_panoptic(pose)
         points = None
         if self.map_points_every and frame.index % self.map_points_every == 0:
             snap = self.core.gmap.snapshot()
