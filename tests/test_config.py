@@ -27,3 +27,13 @@ def test_out_of_range_values(over, said, tmp_path):
     toml.write_text(f"[{sec}]\n{key} = {value}\n")
     with pytest.raises(ConfigError, match=said.split(":")[0].replace(".", r"\.")):
         load_config(toml)
+
+
+@pytest.mark.parametrize("layout, path", [("replica", "cpu-fast.toml"), ("7scenes", "cpu-fast-real.toml")])
+def test_cpu_config_files_spell_out_the_cpu_budget(layout, path):
+    from panotaichi.config import load_config
+    from tests.conftest import ROOT
+
+    budget = load_config(preset=layout, budget="cpu")
+    both = load_config(ROOT / "configs" / path, preset=layout, budget="cpu")
+    assert budget == both
