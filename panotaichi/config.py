@@ -110,7 +110,6 @@ class PanopticConfig:
     iterations: int = 30  # per lifting call after the warm-up
     no_object_weight: float = 0.1  # CE weight of the no-object class (MaskFormer's eos_coef)
     sample_pixels: int = 4096  # labelled pixels drawn per iteration for matching cost and loss
-    train_scale: float = 1.0  # training renders the semantic layer at this fraction of the frame size
     min_target_pixels: int = 16  # smaller target segments are ignored
     lr_sem_radius: float = 1e-3
     lr_sem_opacity: float = 5e-2

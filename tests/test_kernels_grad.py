@@ -11,20 +11,29 @@ from tests.test_kernels import PATHS, assert_forward_matches, assert_stopping_fi
 NAMES = ("means_cam", "rgb", "radius", "opacity", "sem", "sem_radius", "sem_opacity", "K")
 
 
-def grads(fn, tensors, K, width, height, seed=0, **kw):
-    """Gradients of a random linear function of every output w.r.t. every float input."""
+def grads(fn, tensors, K, width, height, seed=0, sparse=0.0, **kw):
+    """Gradients of a random linear function of every output w.r.t. every float input; with
+    `sparse`, that share of the pixels (drawn per output) has zero weight, as a loss on sampled
+    pixels leaves them."""
     leaves = [t.clone().requires_grad_(True) for t in tensors + [K]]
     out = fn(*leaves[:7], leaves[7], width, height, **kw)
-    g = torch.Generator().manual_seed(seed)
-    loss = sum((torch.randn(o.shape, generator=g, dtype=torch.float64).to(o.dtype) * o).sum()
-               for o in out if o is not None)
+    g, g_mask = torch.Generator().manual_seed(seed), torch.Generator().manual_seed(seed + 1)
+    loss = 0.0
+    for o in out:
+        if o is None:
+            continue
+        w = torch.randn(o.shape, generator=g, dtype=torch.float64)
+        if sparse:
+            keep = torch.rand(o.shape[:2], generator=g_mask, dtype=torch.float64) >= sparse
+            w = w * keep.reshape(*o.shape[:2], *[1] * (o.dim() - 2))
+        loss = loss + (w.to(o.dtype) * o).sum()
     loss.backward()
     return [t.grad for t in leaves]
 
 
-def assert_grads_match(tensors, K, width, height, pixel_threads, tol=1e-3):
-    got = grads(render, tensors, K, width, height, pixel_threads=pixel_threads)
-    ref = grads(render_dense, tensors, K, width, height)
+def assert_grads_match(tensors, K, width, height, pixel_threads, tol=1e-3, sparse=0.0):
+    got = grads(render, tensors, K, width, height, sparse=sparse, pixel_threads=pixel_threads)
+    ref = grads(render_dense, tensors, K, width, height, sparse=sparse)
     for name, a, b in zip(NAMES, got, ref):
         assert a is not None and a.shape == b.shape, name
         assert float(b.norm()) > 0, f"{name}: the case exercises no gradient"
@@ -37,6 +46,14 @@ def assert_grads_match(tensors, K, width, height, pixel_threads, tol=1e-3):
 def test_grads_match_twin(pixel_threads, dtype):
     tensors, K = make_scene(400, seed=11, dtype=dtype)
     assert_grads_match(tensors, K, 37, 27, pixel_threads)
+
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
+@pytest.mark.parametrize("sparse", [0.9, 0.99])
+def test_grads_match_twin_with_most_pixels_without_gradient(pixel_threads, sparse):
+    """Pixels whose output grads are all zero are skipped by the backward; the rest must still add up."""
+    tensors, K = make_scene(400, seed=14, dtype=torch.float64)
+    assert_grads_match(tensors, K, 37, 27, pixel_threads, sparse=sparse)
 
 
 @pytest.mark.parametrize("pixel_threads", PATHS)

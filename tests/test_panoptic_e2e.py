@@ -43,11 +43,10 @@ def _run(scene_dir, cfg):
     return {k: (a.result()["pq"], b.result()["pq"]) for k, (a, b) in accs.items()}, lifter, state
 
 
-@pytest.mark.parametrize("train_scale", [1.0, 0.5])  # 0.5: trained on half-size renders, scored at full size
-def test_map_beats_pseudo_labels(tiny_scene, train_scale):
+def test_map_beats_pseudo_labels(tiny_scene):
     cfg = apply_overrides(Config(), {
         "tracking": {"use_gt_poses": True}, "mapping": {"iterations": 15},
-        "panoptic": {"warmup_iterations": 60, "iterations": 20, "num_regions": 32, "train_scale": train_scale},
+        "panoptic": {"warmup_iterations": 60, "iterations": 20, "num_regions": 32},
     })
     scores, lifter, state = _run(tiny_scene, cfg)
     (map_pq, map_scene_pq), (pseudo_pq, pseudo_scene_pq) = scores["map"], scores["pseudo"]

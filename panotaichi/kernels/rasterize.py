@@ -259,15 +259,20 @@ def raster_kernels(cfg: KernelConfig):
     @ti.func
     def pixel_bstate(state: ti.template(), g_vals: ti.template(), g_alpha: ti.template(),
                      g_depth: ti.template(), l, py, px, height, width):
-        """The backward state of a pixel: T final, suffix 0, its output grads, last."""
+        """The backward state of a pixel: T final, suffix 0, its output grads, last. A pixel
+        whose output grads are all zero gives every Gaussian a zero gradient, so its last is 0:
+        no pair visits it (a loss on sampled pixels leaves most of them so)."""
         st = state[(l * height + py) * width + px]
         gd = ti.cast(0.0, real)
         if ti.static(has_depth):
             if l == 0:
                 gd = g_depth[py, px]
         gv = g_vals[l, py, px]
-        return ti.Vector([st[0], 0.0, gv[0], gv[1], gv[2], g_alpha[l, py, px], gd, st[6]],
-                         dt=real)
+        ga = g_alpha[l, py, px]
+        last = st[6]
+        if gv[0] == 0.0 and gv[1] == 0.0 and gv[2] == 0.0 and ga == 0.0 and gd == 0.0:
+            last = 0.0
+        return ti.Vector([st[0], 0.0, gv[0], gv[1], gv[2], ga, gd, last], dt=real)
 
     @ti.kernel
     def backward(tile_start: iarr1,  # (T+1,)

@@ -21,8 +21,6 @@ import numpy as np
 import torch
 
 from panotaichi.config import Config
-from panotaichi.errors import ConfigError
-from panotaichi.io.images import resize_nearest
 from panotaichi.map.gaussians import GaussianMap
 from panotaichi.panoptic.head import PanopticHead
 from panotaichi.panoptic.inference import panoptic_inference
@@ -60,13 +58,6 @@ class PanopticLifter:
         self.gmap = gmap
         self.device = gmap.device
         pc = cfg.panoptic
-        if not 0.0 < pc.train_scale <= 1.0:
-            raise ConfigError(f"panoptic.train_scale {pc.train_scale}: must be in (0, 1]")
-        # The loss reads sample_pixels of a view, so training renders it at train_scale (labels
-        # resampled to match); inference renders at the frames' size.
-        w, h = max(1, round(intrinsics.width * pc.train_scale)), max(1, round(intrinsics.height * pc.train_scale))
-        self.train_intrinsics = intrinsics if (w, h) == (intrinsics.width, intrinsics.height) \
-            else intrinsics.resized(w, h)
         self.class_ids = sorted(categories)
         self._class_index = {c: i for i, c in enumerate(self.class_ids)}
         self.isthing = [categories[c].isthing for c in self.class_ids]
@@ -83,8 +74,7 @@ class PanopticLifter:
 
     # -- training -------------------------------------------------------------------------------
     def _target(self, labels: PanopticLabels, pose: np.ndarray) -> _Target | None:
-        K = self.train_intrinsics
-        flat = resize_nearest(labels.ids, K.width, K.height).reshape(-1).astype(np.int64)
+        flat = labels.ids.reshape(-1).astype(np.int64)
         order, classes = [], []
         for sid, seg in sorted(labels.segments.items()):
             if seg.category_id in self._class_index:
@@ -96,8 +86,7 @@ class PanopticLifter:
         pos = np.clip(np.searchsorted(order_a, flat), 0, len(order_a) - 1)
         seg = np.where(order_a[pos] == flat, pos, -1)
         area = np.bincount(seg[seg >= 0], minlength=len(order_a))
-        pc = self.cfg.panoptic
-        small = area < pc.min_target_pixels * pc.train_scale ** 2  # the threshold is in frame pixels
+        small = area < self.cfg.panoptic.min_target_pixels
         seg[(seg >= 0) & small[np.maximum(seg, 0)]] = -1
         kept = np.nonzero(~small)[0]
         if len(kept) == 0:
@@ -124,12 +113,12 @@ class PanopticLifter:
             ])
         return self._opt
 
-    def _render_semantic(self, pose: np.ndarray, intrinsics: Intrinsics):
+    def _render_semantic(self, pose: np.ndarray):
         """Semantic layer at c2w `pose`, differentiable in the semantic parameters only; caller holds the lock."""
         snap = self.gmap.activated()
         snap = snap._replace(means=snap.means.detach(), colors=snap.colors.detach(),
                              radius=snap.radius.detach(), opacity=snap.opacity.detach())
-        return render_snapshot(snap, world_to_camera(snap.means, pose), intrinsics, layers="semantic")
+        return render_snapshot(snap, world_to_camera(snap.means, pose), self.intrinsics, layers="semantic")
 
     def _step(self, tgt: _Target):
         sample = self.cfg.panoptic.sample_pixels
@@ -139,7 +128,7 @@ class PanopticLifter:
             if self.gmap.n == 0:
                 return None
             opt = self._semantic_optimizer()
-            out = self._render_semantic(tgt.pose, self.train_intrinsics)
+            out = self._render_semantic(tgt.pose)
             sem = out.semantic.reshape(-1, 3)[pixels]  # (P,3)
             mask_logits, class_logits = self.head(sem)
             masks = torch.zeros(len(pixels), len(tgt.classes), device=self.device)
@@ -194,7 +183,7 @@ class PanopticLifter:
         with torch.no_grad(), self.gmap.lock:  # the lock also keeps `lift` from stepping the head meanwhile
             if self.gmap.n == 0:
                 return np.zeros((h, w), np.int32), {}
-            out = self._render_semantic(pose, self.intrinsics)
+            out = self._render_semantic(pose)
             mask_logits, class_logits = self.head(out.semantic.reshape(-1, 3))
             valid = out.semantic_alpha.reshape(-1) > pc.silhouette_threshold
             ids, segments = panoptic_inference(mask_logits, class_logits, self.class_ids, self.isthing,
