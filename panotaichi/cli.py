@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
 import signal
 import sys
@@ -49,6 +50,11 @@ def entry() -> int:
     code = main()
     for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(s, signal.SIG_IGN)
+    recorder = sys.modules.get("panotaichi.record.rerun_recorder")
+    if recorder is not None and recorder.STUCK.is_set():  # rerun's exit handlers would wait on it forever
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
     return code
 
 

@@ -355,3 +355,31 @@ def test_renders_recorded_every_kth_frame_inputs_every_frame(scene, tmp_path):
     assert rrd.frames(f"{IMG}/render/rgb", "EncodedImage:blob") == {0, 3, 6}
     assert rrd.frames(f"{IMG}/render/semantic", "SegmentationImage:buffer") == {0, 3, 6}
     assert rrd.frames(f"{IMG}/input/rgb", "EncodedImage:blob") == set(range(N)) and sorted(rrd.poses()) == list(range(N))
+
+
+def test_a_recording_sink_that_never_finishes_does_not_hang_the_run(scene, tmp_path, monkeypatch):
+    """rerun's disconnect can wait forever once its file writer died of a failed write (a full
+    disk, seen on a 1 MB tmpfs); the run must still end, with the recording reported cut."""
+    import rerun as rr
+
+    from panotaichi.errors import OutputError
+    from panotaichi.record import rerun_recorder
+
+    release, real = threading.Event(), rr.RecordingStream.disconnect
+
+    def hang(self):
+        release.wait()
+        real(self)
+
+    monkeypatch.setattr(rr.RecordingStream, "disconnect", hang)
+    monkeypatch.setattr(rerun_recorder, "DISCONNECT_TIMEOUT_S", 0.5)
+    core_f, lift_f = factories()
+    try:
+        with pytest.raises(OutputError, match=r"recording.rrd \(cut short\)"):
+            run(scene, config(), tmp_path / "r", core_factory=core_f, lifter_factory=lift_f, progress=False)
+        assert rerun_recorder.STUCK.is_set()
+        stamps, _ = read_tum_trajectory(tmp_path / "r" / "trajectory.txt")
+        assert len(stamps) == N  # everything else was written
+    finally:
+        release.set()
+        rerun_recorder.STUCK.clear()

@@ -19,6 +19,7 @@ be called from a `finally` so that a Ctrl-C or a failing stage still leaves a co
 from __future__ import annotations
 
 import logging
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -106,6 +107,10 @@ class _EventHandler(logging.Handler):
             self.recorder.event(record.getMessage(), "error" if record.levelno >= logging.ERROR else "warning")
         except Exception:  # a logging handler must never raise
             self.handleError(record)
+
+
+DISCONNECT_TIMEOUT_S = 60.0  # a healthy file sink finishes a large recording in seconds
+STUCK = threading.Event()  # a sink would not finish: the process must not wait on rerun at exit
 
 
 class RerunRecorder:
@@ -227,4 +232,21 @@ class RerunRecorder:
         except RuntimeError as e:  # a viewer (--connect / --spawn) out of reach, or the file sink failed
             self.warning = f"not everything logged reached its sinks: {e}"
         finally:
-            self.rec.disconnect()  # ends the file sink: writes the footer
+            self._disconnect()
+
+    def _disconnect(self) -> None:
+        """End the sinks (the file sink writes the footer). After a failed write (a full disk)
+        rerun's disconnect can wait forever for the file sink's dead writer, so it runs on a
+        watchdog thread; past DISCONNECT_TIMEOUT_S the file is left cut and the process marked
+        `stuck`, for the command to exit without waiting on rerun's exit handlers."""
+        done = threading.Event()
+
+        def disconnect() -> None:
+            self.rec.disconnect()
+            done.set()
+
+        threading.Thread(target=disconnect, name="rrd-disconnect", daemon=True).start()
+        if not done.wait(DISCONNECT_TIMEOUT_S):
+            STUCK.set()
+            self.warning = f"the recording's file sink did not finish within {DISCONNECT_TIMEOUT_S:g} s " \
+                           f"(a write to {self.path} failed)"
