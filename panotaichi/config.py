@@ -236,10 +236,10 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 
 # The budgets `stream --budget` chooses between (auto: cpu when Taichi runs on the CPU), a layer
 # between the dataset preset and --config. "paper" is the presets' settings as they are. "cpu"
-# is what two cores run near online: frames at most 320 px wide, a quarter to a sixth of SplaTAM's
-# iterations (the figures are in docs/PERFORMANCE.md), the map's renders recorded every 5th frame; on
-# real sensor data, more tracking iterations with a loss led by depth (configs/cpu-fast-real.toml
-# says why).
+# is the cheapest that still tracks well on two cores: frames at most 320 px wide, a quarter to
+# a sixth of SplaTAM's iterations (the figures are in docs/PERFORMANCE.md), the map's renders
+# recorded every 5th frame; on real sensor data, more tracking iterations with a loss led by
+# depth (configs/cpu-fast-real.toml says why).
 REAL_LAYOUTS = ("tum", "7scenes", "scannet", "mcap")
 BUDGETS = ("auto", "paper", "cpu")
 _CPU_BUDGET: dict[str, dict[str, Any]] = {

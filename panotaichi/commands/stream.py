@@ -83,9 +83,9 @@ def add_parser(subparsers) -> None:
                    help="render panoptic/ and renders/ (and score) every N-th frame only (default: every frame)")
     p.add_argument("--budget", choices=BUDGETS, default="auto",
                    help="iterations and frame size: cpu (frames at most 320 px wide, a quarter to a sixth of "
-                        "SplaTAM's iterations; near online on two cores) or paper (the dataset preset's, "
-                        "SplaTAM's); auto: cpu when Taichi runs on the CPU (default: auto). --config and "
-                        "--set apply on top")
+                        "SplaTAM's iterations, the map's renders recorded every 5th frame) or paper (the "
+                        "dataset preset's, SplaTAM's); auto: cpu when Taichi runs on the CPU (default: auto). "
+                        "--config and --set apply on top")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_backend_options(p)
     add_reader_options(p)
