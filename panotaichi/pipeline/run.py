@@ -305,12 +305,12 @@ class _Parts:
 
 @dataclass(frozen=True)
 class _Outcome:
-    """How this session of the run went."""
+    """How this invocation of `run` went (a resumed run has one per resume)."""
 
     status: str  # complete | interrupted | failed
     seconds: float
-    offset: int  # frames done before this session
-    skipped: int  # bad frames passed over, all sessions
+    offset: int  # frames done before this invocation
+    skipped: int  # bad frames passed over, since the run began
     evaluate: bool
 
 

@@ -1,7 +1,7 @@
-"""A resumed run's recording in parts: each earlier session's file, cut back to the frames its
+"""A resumed run's recording in parts: each earlier invocation's file, cut back to the frames its
 checkpoint kept, waits as `recording.partK.rrd` and is merged into `recording.rrd` at the end.
 
-A session killed after its last checkpoint logged frames that the next session does again; the
+A run killed after its last checkpoint logged frames that its resumption does again; the
 part keeps only the frames before the resume point, so the merged recording has each frame once.
 Rows with no frame time (static camera and label set, recording properties) are kept.
 """
@@ -62,7 +62,7 @@ def keep_frames_before(src: Path, dst: Path, frame: int, recording_id: str) -> N
 
 
 def set_aside(run_dir: Path, resume_at: int, recording_id: str) -> None:
-    """Move the last session's recording.rrd to the next recording.partK.rrd, keeping only the
+    """Move the previous invocation's recording.rrd to the next recording.partK.rrd, keeping only the
     frames before `resume_at` (those the checkpoint holds)."""
     current = run_dir / RRD
     if not current.exists():
