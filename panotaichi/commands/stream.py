@@ -126,12 +126,12 @@ def build_config(args: argparse.Namespace, budget: str = "paper") -> Config:
     return apply_overrides(cfg, over, "command line") if over else cfg
 
 
-def budget_line(budget: str, cfg: Config, args: argparse.Namespace) -> str:
-    """One line: the budget the run uses, what that means here, and how to change it."""
-    from panotaichi.io import open_scene
+def budget_line(budget: str, cfg: Config, args: argparse.Namespace, native) -> str:
+    """One line: the budget the run uses, what that means for the scene's camera `native`
+    (Intrinsics as stored), and how to change it."""
+    from panotaichi.io.scene import output_size
 
-    with open_scene(args.dataset, cfg.reader, pseudo_labels=False) as scene:
-        size = f"{scene.intrinsics.width}x{scene.intrinsics.height}"
+    size = "x".join(map(str, output_size(native, cfg.reader)))
     t, m = cfg.tracking, cfg.mapping
     chosen = "chosen for the CPU" if args.budget == "auto" and budget == "cpu" else "asked for"
     other = "--budget paper for the paper's" if budget == "cpu" else "--budget cpu for two cores"
@@ -154,6 +154,7 @@ def run(args: argparse.Namespace) -> int:
     # Bad input fails here, in a moment, not after Taichi's start-up.
     with open_scene(args.dataset, cfg.reader, pseudo_labels=cfg.panoptic.enabled and not cfg.segment.segmenter) as s:
         s.check_poses()
+        native = s.native_intrinsics
     from panotaichi import backend
     from panotaichi.pipeline import StageError
     from panotaichi.pipeline import run as run_pipeline
@@ -167,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.resume:  # a resumed run keeps the settings in its config.toml
         budget = args.budget if args.budget != "auto" else ("cpu" if info.arch == "cpu" else "paper")
         cfg = build_config(args, budget)
-        print(budget_line(budget, cfg, args), file=sys.stderr)
+        print(budget_line(budget, cfg, args, native), file=sys.stderr)
     try:
         with sigterm_as_interrupt():
             metrics = run_pipeline(args.dataset, cfg, run_dir, resume=bool(args.resume), evaluate=args.eval,

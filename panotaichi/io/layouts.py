@@ -87,19 +87,24 @@ def _intrinsics_from_K(K: np.ndarray, width: int, height: int) -> Intrinsics:
     return Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height))
 
 
-SIZE_PROBES = 5  # frames tried for the native size, so one bad first frame can be skipped
+PROBES = 5  # frames tried where a scene-wide fact is read off one frame, so a bad first frame can be skipped
 
 
-def _image_size(paths: list[Path], read=read_color) -> tuple[int, int]:
-    """(width, height) of the first of `paths` that decodes, which fixes the scene's native size;
-    the first frame's InputError when none of the first SIZE_PROBES does."""
+def first_decoded(items: list, read):
+    """read(item) of the first of `items` that decodes; the first InputError when none of the
+    first PROBES does."""
     first_error = None
-    for path in paths[:SIZE_PROBES]:
+    for item in items[:PROBES]:
         try:
-            return tuple(read(path).shape[1::-1])
+            return read(item)
         except InputError as e:
             first_error = first_error or e
     raise first_error
+
+
+def _image_size(paths: list[Path], read=read_color) -> tuple[int, int]:
+    """(width, height) of the first of `paths` that decodes: the scene's native size."""
+    return tuple(first_decoded(paths, read).shape[1::-1])
 
 
 def _numbered(folder: Path, pattern: str) -> list[Path]:

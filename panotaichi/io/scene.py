@@ -13,7 +13,7 @@ from panotaichi.config import ReaderConfig
 from panotaichi.errors import ConfigError, InputError
 from panotaichi.io.images import resize_color, resize_nearest
 from panotaichi.io.labels import PanopticFolder
-from panotaichi.io.layouts import Entry, Source
+from panotaichi.io.layouts import Entry, Source, first_decoded
 from panotaichi.io.prefetch import Prefetcher
 from panotaichi.io.registration import StoredColor, register_color
 from panotaichi.types import Category, Frame, Intrinsics, PanopticLabels
@@ -205,13 +205,7 @@ class Scene:
     def _first_depth(self) -> np.ndarray:
         """The native depth of the first frame that decodes among the first few (a bad frame 0
         is for skip_bad_frames to pass over, not the fingerprint to fail on)."""
-        first_error = None
-        for e in self._src.entries[:5]:
-            try:
-                return self._src.load(e)[1]
-            except InputError as err:
-                first_error = first_error or err
-        raise first_error
+        return first_decoded(self._src.entries, lambda e: self._src.load(e)[1])
 
     def depth_range(self, samples: int = 5) -> tuple[float, float] | None:
         """(min, max) valid depth in metres over `samples` frames spread over the sequence; None if all
