@@ -165,3 +165,38 @@ def test_cpu_row_bands_forward_and_grads_match_twin(width, height, rows):
     K[0, 0], K[1, 1], K[0, 2], K[1, 2] = 3.0 * width, 3.0 * width, width / 2, height / 2
     assert_forward_matches(tensors, K, width, height, False, tol=1e-9)
     assert_grads_match(tensors, K, width, height, False)
+
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
+def test_tile_subset_equals_the_full_render_on_its_tiles(pixel_threads):
+    """`tiles`: the kept tiles render and differentiate exactly as in the full render, the others
+    stay empty; a loss on the kept tiles' pixels gets the full render's gradients."""
+    tensors, K = make_scene(500, seed=21, dtype=torch.float64)
+    width, height, tile = 37, 27, 8
+    tiles = torch.rand(4, 5, generator=torch.Generator().manual_seed(3)) < 0.4
+    assert 0 < int(tiles.sum()) < tiles.numel()
+    inside = tiles.repeat_interleave(tile, 0).repeat_interleave(tile, 1)[:height, :width]
+
+    def run(**kw):
+        leaves = [t.clone().requires_grad_(True) for t in tensors + [K]]
+        out = render(*leaves[:7], leaves[7], width, height, tile=tile, pixel_threads=pixel_threads, **kw)
+        g = torch.Generator().manual_seed(5)
+        loss = sum((torch.randn(o.shape, generator=g, dtype=torch.float64)
+                    * inside.reshape(height, width, *[1] * (o.dim() - 2)) * o).sum() for o in out)
+        loss.backward()
+        return out, [t.grad for t in leaves]
+
+    (full, g_full), (part, g_part) = run(), run(tiles=tiles)
+    for name, a, b in zip(("color", "depth", "alpha", "semantic", "semantic_alpha"), part, full):
+        assert torch.equal(a[inside], b[inside].detach()), name
+        assert float(a[~inside].detach().abs().max()) == 0.0, name
+        assert float(b[~inside].detach().abs().max()) > 0.0, f"{name}: the dropped tiles are not empty in the full render"
+    for name, a, b in zip(NAMES, g_part, g_full):
+        assert float(b.norm()) > 0, name
+        assert torch.allclose(a, b, rtol=1e-10, atol=1e-12), name
+
+
+def test_tile_subset_shape_is_checked():
+    tensors, K = make_scene(10, seed=1)
+    with pytest.raises(ValueError, match="tiles must be a bool tensor of shape"):
+        render(*tensors, K, 37, 27, tile=8, tiles=torch.ones(3, 5, dtype=torch.bool))

@@ -51,10 +51,26 @@ def project_and_bin(cfg: KernelConfig, means, radius, opacity, vals, k4, width, 
     return gdata, rect, tile_start, pairs
 
 
-def _forward_job(cfg: KernelConfig, means, radius, opacity, vals, k4, width, height):
-    """Stages 1-3. Returns (state (L,H,W,FSTATE), saved for backward)."""
+def keep_tiles(tile_start, pairs, tiles):
+    """The pair lists of the tiles where `tiles` (T,) bool is True; the others become empty.
+
+    tile_start (T+1,) int32, pairs (P,) int32 as from bin_pairs. A tile with an empty list
+    renders as empty space (T = 1, nothing accumulated) and adds no gradient."""
+    counts = tile_start[1:] - tile_start[:-1]
+    pair_tile = torch.repeat_interleave(torch.arange(counts.numel(), device=counts.device), counts)
+    kept = torch.where(tiles, counts, torch.zeros_like(counts))
+    start = torch.zeros_like(tile_start)
+    torch.cumsum(kept, 0, out=start[1:])
+    return start, pairs[tiles[pair_tile]]
+
+
+def _forward_job(cfg: KernelConfig, means, radius, opacity, vals, k4, width, height, tiles=None):
+    """Stages 1-3; tiles (T,) bool or None (all). Returns (state (L,H,W,FSTATE), saved for
+    backward)."""
     gdata, rect, tile_start, pairs = project_and_bin(cfg, means, radius, opacity, vals, k4, width,
                                                      height)
+    if tiles is not None:
+        tile_start, pairs = keep_tiles(tile_start, pairs, tiles)
     # The records in pair order, (L,P,GDATA): the rasterizer then reads them one after another
     # (each CPU band and the backward walk a tile's list again) instead of one random
     # Gaussian id at a time.
@@ -107,11 +123,12 @@ def _k_grad(means, radius, g_out):
 
 
 class _Render(torch.autograd.Function):
-    """Inputs after ctx: cfg, width, height, then the ten tensors of `render` (None allowed for
-    a layer that is not rendered). Outputs: the rendered fields only, in RenderOutput order."""
+    """Inputs after ctx: cfg, width, height, the tile mask (or None), then the eight tensors of
+    `render` (None allowed for a layer that is not rendered). Outputs: the rendered fields only,
+    in RenderOutput order."""
 
     @staticmethod
-    def forward(ctx, cfg, width, height, means, rgb, radius, opacity, sem, sem_radius,
+    def forward(ctx, cfg, width, height, tiles, means, rgb, radius, opacity, sem, sem_radius,
                 sem_opacity, K):
         k4 = [float(x) for x in K.detach().cpu()[[0, 1, 0, 1], [0, 1, 2, 2]]]  # fx fy cx cy
         layers = ([(rgb, radius, opacity)] if cfg.color else []) + \
@@ -125,7 +142,7 @@ class _Render(torch.autograd.Function):
         means_d = means.detach().contiguous()
         vals_l, radius_l, opac_l = stack(0), stack(1), stack(2)
         state, saved = backend.launch(_forward_job, cfg, means_d, radius_l, opac_l, vals_l, k4,
-                                      width, height)
+                                      width, height, tiles)
         ctx.cfg, ctx.k4, ctx.size, ctx.saved = cfg, k4, (width, height), saved
         ctx.dtypes = [None if t is None else t.dtype
                       for t in (means, rgb, radius, opacity, sem, sem_radius, sem_opacity, K)]
@@ -154,12 +171,12 @@ class _Render(torch.autograd.Function):
             res[1:4] = [g_v[0], g_radius[0], g_opac[0]]
         if cfg.semantic:
             res[4:7] = [g_v[-1], g_radius[-1], g_opac[-1]]
-        need = ctx.needs_input_grad[3:]
+        need = ctx.needs_input_grad[4:]
         if need[7]:
             res[7] = _k_grad(means, radius_l, g_out)
         res = [r.to(d) if (r is not None and n) else None
                for r, d, n in zip(res, ctx.dtypes, need)]
-        return (None, None, None, *res)
+        return (None, None, None, None, *res)
 
 
 def _check(means_cam, per_gaussian: dict, K, width, height, tile) -> None:
@@ -202,8 +219,8 @@ def _check(means_cam, per_gaussian: dict, K, width, height, tile) -> None:
 
 
 def render(means_cam, rgb, radius, opacity, sem, sem_radius, sem_opacity, K, width, height, *,
-           layers: str = "both", tile: int = TILE, pixel_threads: bool | None = None
-           ) -> RenderOutput:
+           layers: str = "both", tile: int = TILE, pixel_threads: bool | None = None,
+           tiles: torch.Tensor | None = None) -> RenderOutput:
     """Splat N Gaussians into a width x height image; differentiable in every float input.
 
     means_cam (N,3) camera-frame centres, OpenCV axes; rgb (N,3); radius (N,); opacity (N,);
@@ -213,6 +230,8 @@ def render(means_cam, rgb, radius, opacity, sem, sem_radius, sem_opacity, K, wid
     leaves the others None (sem, sem_radius, sem_opacity may then be None); layers="semantic"
     only the last two (rgb, radius, opacity may be None). pixel_threads: the per-pixel (GPU)
     kernels instead of the per-Gaussian CPU ones; default: per-pixel exactly on a GPU backend.
+    tiles (ceil(H/tile), ceil(W/tile)) bool: render only these tiles, exactly as a full render
+    would; the pixels of the others come out empty (values 0, alpha 0) and take no gradient.
     """
     if layers not in LAYERS:
         raise ValueError(f"layers must be one of {LAYERS}, not {layers!r}")
@@ -221,6 +240,11 @@ def render(means_cam, rgb, radius, opacity, sem, sem_radius, sem_opacity, K, wid
                        "opacity": (opacity, 0, color), "sem": (sem, 3, semantic),
                        "sem_radius": (sem_radius, 0, semantic),
                        "sem_opacity": (sem_opacity, 0, semantic)}, K, width, height, tile)
+    if tiles is not None:
+        shape = (-(-int(height) // int(tile)), -(-int(width) // int(tile)))
+        if not isinstance(tiles, torch.Tensor) or tiles.dtype != torch.bool or tuple(tiles.shape) != shape:
+            raise ValueError(f"tiles must be a bool tensor of shape {shape}, not {getattr(tiles, 'shape', tiles)}")
+        tiles = tiles.reshape(-1).to(means_cam.device)
     if pixel_threads is None:
         pixel_threads = backend.info().arch != "cpu"
     need_app = any(t is not None and t.requires_grad
@@ -228,7 +252,7 @@ def render(means_cam, rgb, radius, opacity, sem, sem_radius, sem_opacity, K, wid
                                  (sem_opacity, semantic)) if on)
     cfg = KernelConfig(dtype=_DTYPES[means_cam.dtype], gpu=bool(pixel_threads), color=color,
                        semantic=semantic, grad_appearance=need_app, tile=int(tile))
-    outs = list(_Render.apply(cfg, int(width), int(height), means_cam, rgb, radius, opacity, sem,
+    outs = list(_Render.apply(cfg, int(width), int(height), tiles, means_cam, rgb, radius, opacity, sem,
                               sem_radius, sem_opacity, K))
     c = outs[:3] if color else [None] * 3
     s = outs[-2:] if semantic else [None] * 2
