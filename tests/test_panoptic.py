@@ -71,6 +71,37 @@ def test_costs_match_direct_formulas():
             torch.testing.assert_close(focal_cost(logits, targets)[i, j], focal, rtol=1e-4, atol=1e-6)
 
 
+def _direct_dice_focal(logits, t):
+    p = torch.sigmoid(logits.double())
+    t = t.double()
+    dice = 1 - (2 * (p * t).sum() + 1) / (p.sum() + t.sum() + 1)
+    pt = p * t + (1 - p) * (1 - t)
+    focal = (-(0.25 * t + 0.75 * (1 - t)) * (1 - pt) ** 2 * torch.log(pt)).mean()
+    return dice, focal
+
+
+def test_loss_terms_match_direct_formulas_on_the_matched_pairs():
+    targets, classes, n, k = _case(4, p=300, n=6, g=3)
+    mask_logits, class_logits = 4 * torch.randn(300, n), torch.randn(n, k + 1)
+    w = LossWeights(ce=1.0, dice=1.0, focal=1.0)
+    loss = matched_loss(mask_logits, class_logits, targets, classes, w)
+    assert len(loss.regions) == 3
+    pairs = [_direct_dice_focal(mask_logits[:, r], targets[:, c]) for r, c in zip(loss.regions, loss.targets)]
+    torch.testing.assert_close(float(loss.dice), float(sum(d for d, _ in pairs) / 3), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(float(loss.focal), float(sum(f for _, f in pairs) / 3), rtol=1e-5, atol=1e-6)
+
+
+def test_focal_cost_is_finite_for_confident_logits():
+    targets, _, n, _ = _case(5, p=40, n=3, g=2)
+    logits = torch.tensor([-60.0, 0.0, 60.0]).repeat(40, 1)
+    cost = focal_cost(logits, targets)
+    assert bool(torch.isfinite(cost).all())
+    # a confident right answer costs nothing, a confident wrong one alpha-weighted |x| per pixel
+    t = targets[:, 0]
+    wrong = (0.25 * 60.0 * (t == 1).sum() + 0.0) / 40  # logit -60 on positives: -log p = 60
+    torch.testing.assert_close(float(cost[0, 0]), float(wrong), rtol=1e-5, atol=1e-5)
+
+
 def test_loss_trains_head_to_targets():
     targets, classes, n, k = _case(3, p=400, n=8, g=3)
     emb = torch.randn(3, 3)[targets.argmax(1)] + 0.05 * torch.randn(400, 3)  # one embedding per segment

@@ -54,10 +54,21 @@ def dice_cost(mask_logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
 
 
 def focal_cost(mask_logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
-    """mask_logits (P,N), targets (P,G) -> (N,G) mean focal loss of every pair over the P pixels."""
-    pos = _focal_elements(mask_logits, torch.ones_like(mask_logits))  # loss if the target is 1
-    neg = _focal_elements(mask_logits, torch.zeros_like(mask_logits))
-    return (pos.T @ targets + neg.T @ (1 - targets)) / mask_logits.shape[0]
+    """mask_logits (P,N), targets (P,G) -> (N,G) mean focal loss of every pair over the P pixels.
+
+    Per pixel the loss is pos if the target is 1, neg if 0: the sum over pixels is
+    (pos - neg)^T t + sum(neg), one product instead of two."""
+    p = torch.sigmoid(mask_logits)
+    sp_neg = F.softplus(-mask_logits)  # -log p
+    pos = FOCAL_ALPHA * (1 - p) ** FOCAL_GAMMA * sp_neg
+    neg = (1 - FOCAL_ALPHA) * p ** FOCAL_GAMMA * (sp_neg + mask_logits)  # -log(1 - p) = softplus(x)
+    return ((pos - neg).T @ targets + neg.sum(0)[:, None]) / mask_logits.shape[0]
+
+
+def _paired_dice(mask_logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """(P,G) logits and targets, column j against column j -> (G,) dice loss of each pair."""
+    p = torch.sigmoid(mask_logits)
+    return 1 - (2 * (p * targets).sum(0) + 1) / (p.sum(0) + targets.sum(0) + 1)
 
 
 def matched_loss(mask_logits: torch.Tensor, class_logits: torch.Tensor, targets: torch.Tensor,
@@ -81,8 +92,8 @@ def matched_loss(mask_logits: torch.Tensor, class_logits: torch.Tensor, targets:
     if len(rows):
         m = mask_logits[:, rows_t]  # (P,G') matched predictions, column j against target j
         t = targets[:, cols_t]
-        dice = dice_cost(m, t).diagonal().mean()
-        focal = focal_cost(m, t).diagonal().mean()
+        dice = _paired_dice(m, t).mean()
+        focal = _focal_elements(m, t).mean()
     else:
         dice = focal = mask_logits.sum() * 0
     ce, dice, focal = w.ce * ce, w.dice * dice, w.focal * focal
