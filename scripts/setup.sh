@@ -21,6 +21,6 @@ PY=${PYTHON:-python3}
 stamp=.venv/.panotaichi-installed
 if [ ! -f "$stamp" ] || [ setup.cfg -nt "$stamp" ]; then
   .venv/bin/python -m pip install -q --upgrade pip
-  .venv/bin/python -m pip install -q -e '.[dev,labels]'
+  .venv/bin/python -m pip install -q -e '.[dev,labels,batch]'
   touch "$stamp"
 fi

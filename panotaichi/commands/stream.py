@@ -57,6 +57,22 @@ def add_parser(subparsers) -> None:
     p.add_argument("--force", action="store_true",
                    help="with --out: start over in a folder that holds a run, deleting that run's files "
                         "(nothing else in the folder)")
+    viewer = p.add_mutually_exclusive_group()
+    viewer.add_argument("--spawn", action="store_true", help="also open a live Rerun viewer")
+    viewer.add_argument("--connect", nargs="?", const="127.0.0.1:9876", default=None, metavar="ADDR",
+                        help="also stream to a running Rerun viewer at ADDR (host:port or a rerun+http:// URL; "
+                             "default 127.0.0.1:9876)")
+    p.add_argument("--mcap", metavar="FILE", default=None,
+                   help="also write an MCAP with Foxglove schemas (images, calibration, poses, transforms)")
+    p.add_argument("--eval", action="store_true",
+                   help="score the run against the scene's ground truth at the end (merged into metrics.json)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_run_options(p)
+    p.set_defaults(func=run)
+
+
+def add_run_options(p: argparse.ArgumentParser) -> None:
+    """The options of how a run is made, which `panotaichi batch` passes on to each scene's stream."""
     p.add_argument("--gt-poses", action="store_true",
                    help="map at the dataset's ground-truth poses instead of tracking (tracking.use_gt_poses)")
     p.add_argument("--no-panoptic", action="store_true",
@@ -70,15 +86,6 @@ def add_parser(subparsers) -> None:
                         "built-in segmenter)")
     p.add_argument("--sequential", action="store_true",
                    help="run the same stages one after another in one thread (debugging, determinism)")
-    viewer = p.add_mutually_exclusive_group()
-    viewer.add_argument("--spawn", action="store_true", help="also open a live Rerun viewer")
-    viewer.add_argument("--connect", nargs="?", const="127.0.0.1:9876", default=None, metavar="ADDR",
-                        help="also stream to a running Rerun viewer at ADDR (host:port or a rerun+http:// URL; "
-                             "default 127.0.0.1:9876)")
-    p.add_argument("--mcap", metavar="FILE", default=None,
-                   help="also write an MCAP with Foxglove schemas (images, calibration, poses, transforms)")
-    p.add_argument("--eval", action="store_true",
-                   help="score the run against the scene's ground truth at the end (merged into metrics.json)")
     p.add_argument("--eval-every", type=int, default=None, metavar="N",
                    help="render panoptic/ and renders/ (and score) every N-th frame only (default: every frame)")
     p.add_argument("--budget", choices=BUDGETS, default="auto",
@@ -86,11 +93,9 @@ def add_parser(subparsers) -> None:
                         "SplaTAM's iterations, the map's renders recorded every 5th frame) or paper (the "
                         "dataset preset's, SplaTAM's); auto: cpu when Taichi runs on the CPU (default: auto). "
                         "--config and --set apply on top")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_backend_options(p)
     add_reader_options(p)
     add_config_options(p)
-    p.set_defaults(func=run)
 
 
 def build_config(args: argparse.Namespace, budget: str = "paper") -> Config:
