@@ -96,9 +96,7 @@ class PanopticConfig:
     enabled: bool = True
     num_regions: int = 64  # N
     hidden: int = 64  # H
-    weight_color: float = 1.0  # lambda_1 .. lambda_5 of Eq. 14
-    weight_depth: float = 1.0
-    weight_ce: float = 1.0
+    weight_ce: float = 1.0  # lambda_3 .. lambda_5 of Eq. 14 (lambda_1, 2: mapping.color_weight, depth_weight)
     weight_dice: float = 1.0
     weight_focal: float = 20.0
     warmup_iterations: int = 100
@@ -110,6 +108,7 @@ class PanopticConfig:
     iterations: int = 30  # per lifting call after the warm-up
     no_object_weight: float = 0.1  # CE weight of the no-object class (MaskFormer's eos_coef)
     sample_pixels: int = 4096  # labelled pixels drawn per iteration for matching cost and loss
+    sample_tiles: float = 1.0  # share of a view's labelled tiles rendered per iteration (1: all)
     min_target_pixels: int = 16  # smaller target segments are ignored
     lr_sem_radius: float = 1e-3
     lr_sem_opacity: float = 5e-2
@@ -152,7 +151,6 @@ class PipelineConfig:
 
 @dataclass(frozen=True)
 class RecordConfig:
-    enabled: bool = True
     map_points_every: int = 10  # frames
     renders_every: int = 1  # frames: the map's colour, depth and panoptic renders (the inputs go every frame)
     spawn: bool = False
@@ -290,9 +288,15 @@ def _coerce(value: Any, like: Any, where: str) -> Any:
         raise ConfigError(f"{where}: expected {type(like).__name__}, got {value!r}") from None
 
 
-def apply_overrides(cfg: Config, overrides: dict[str, dict[str, Any]], source: str = "override") -> Config:
+# Options earlier versions wrote into RUN/config.toml that no longer exist: skipped when read from
+# a file, so that such runs still resume.
+RETIRED = {"panoptic.weight_color", "panoptic.weight_depth", "record.enabled"}
+
+
+def apply_overrides(cfg: Config, overrides: dict[str, dict[str, Any]], source: str = "override",
+                    from_file: bool = False) -> Config:
     """Return cfg with {section: {field: value}} applied; unknown names and values out of range
-    (`validate`) are ConfigErrors."""
+    (`validate`) are ConfigErrors. from_file: RETIRED options are skipped."""
     sections = {f.name: f for f in fields(cfg)}
     new = {}
     for sec, values in overrides.items():
@@ -304,6 +308,8 @@ def apply_overrides(cfg: Config, overrides: dict[str, dict[str, Any]], source: s
         known = {f.name for f in fields(current)}
         changes = {}
         for k, v in values.items():
+            if from_file and f"{sec}.{k}" in RETIRED:
+                continue
             if k not in known:
                 raise ConfigError(f"{source}: unknown option {sec}.{k} (known: {', '.join(sorted(known))})")
             changes[k] = _coerce(v, getattr(current, k), f"{source}: {sec}.{k}")
@@ -328,6 +334,7 @@ AT_LEAST_ONE = {"reader.stride", "mapping.keyframe_every", "mapping.window", "pa
                 "panoptic.hidden", "stl.frames", "pipeline.queue_size", "eval.eval_every", "eval.id_gap",
                 "tracking.coarse_factor", "segment.image_size", "record.renders_every"}
 FRACTIONS = {"segment.confidence", "segment.iou", "panoptic.confidence_threshold", "map.init_opacity"}
+POSITIVE_FRACTIONS = {"panoptic.sample_tiles"}
 
 
 def validate(cfg: Config) -> Config:
@@ -343,6 +350,8 @@ def validate(cfg: Config) -> Config:
                 raise ConfigError(f"{key} = {v}: must be at least {low}")
             if key in FRACTIONS and not 0.0 <= v <= 1.0:
                 raise ConfigError(f"{key} = {v}: must lie in [0, 1]")
+            if key in POSITIVE_FRACTIONS and not 0.0 < v <= 1.0:
+                raise ConfigError(f"{key} = {v}: must lie in (0, 1]")
     return cfg
 
 
@@ -351,7 +360,9 @@ def load_config(path: str | Path | None = None, preset: str | None = None,
     """Defaults <- preset <- budget ("paper": none, "cpu") <- TOML file <- overrides."""
     cfg = Config()
     if preset:
-        cfg = apply_overrides(cfg, PRESETS.get(preset, {}), f"preset {preset}")
+        if preset not in PRESETS:
+            raise ConfigError(f"unknown preset {preset!r} (known: {', '.join(PRESETS)})")
+        cfg = apply_overrides(cfg, PRESETS[preset], f"preset {preset}")
     if budget != "paper":
         cfg = apply_overrides(cfg, budget_overrides(budget, preset), f"budget {budget}")
     if path:
@@ -362,7 +373,7 @@ def load_config(path: str | Path | None = None, preset: str | None = None,
             data = tomllib.loads(p.read_text())
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"not valid TOML: {e}", p) from None
-        cfg = apply_overrides(cfg, data, str(p))
+        cfg = apply_overrides(cfg, data, str(p), from_file=True)
     if overrides:
         cfg = apply_overrides(cfg, overrides)
     return cfg

@@ -37,3 +37,24 @@ def test_cpu_config_files_spell_out_the_cpu_budget(layout, path):
     budget = load_config(preset=layout, budget="cpu")
     both = load_config(ROOT / "configs" / path, preset=layout, budget="cpu")
     assert budget == both
+
+
+def test_unknown_preset_is_refused():
+    with pytest.raises(ConfigError, match=r"unknown preset 'kitti' \(known: replica, "):
+        load_config(preset="kitti")
+
+
+def test_retired_options_are_skipped_in_files_only(tmp_path):
+    # a run folder's config.toml written before these options went away still loads (resume)
+    toml = tmp_path / "config.toml"
+    toml.write_text("[panoptic]\nweight_color = 1.0\nweight_depth = 1.0\niterations = 7\n"
+                    "[record]\nenabled = true\n")
+    assert load_config(toml).panoptic.iterations == 7
+    with pytest.raises(ConfigError, match="unknown option panoptic.weight_color"):
+        load_config(overrides={"panoptic": {"weight_color": 1.0}})
+
+
+@pytest.mark.parametrize("value", [0.0, -0.5, 1.5])
+def test_sample_tiles_must_be_a_positive_share(value):
+    with pytest.raises(ConfigError, match=r"panoptic.sample_tiles = .*: must lie in \(0, 1\]"):
+        load_config(overrides={"panoptic": {"sample_tiles": value}})

@@ -43,10 +43,11 @@ def _run(scene_dir, cfg):
     return {k: (a.result()["pq"], b.result()["pq"]) for k, (a, b) in accs.items()}, lifter, state
 
 
-def test_map_beats_pseudo_labels(tiny_scene):
+@pytest.mark.parametrize("sample_tiles", [1.0, 0.5])
+def test_map_beats_pseudo_labels(tiny_scene, sample_tiles):
     cfg = apply_overrides(Config(), {
         "tracking": {"use_gt_poses": True}, "mapping": {"iterations": 15},
-        "panoptic": {"warmup_iterations": 60, "iterations": 20, "num_regions": 32},
+        "panoptic": {"warmup_iterations": 60, "iterations": 20, "num_regions": 32, "sample_tiles": sample_tiles},
     })
     scores, lifter, state = _run(tiny_scene, cfg)
     (map_pq, map_scene_pq), (pseudo_pq, pseudo_scene_pq) = scores["map"], scores["pseudo"]
@@ -55,3 +56,19 @@ def test_map_beats_pseudo_labels(tiny_scene):
     # the checkpoint round-trips
     lifter.load_state_dict(state)
     assert all(np.array_equal(a, b) for a, b in zip(lifter.head.state_dict().values(), state["head"].values()))
+
+
+def test_tile_sampling_draws_only_from_the_rendered_tiles(tiny_scene):
+    cfg = apply_overrides(Config(), {"panoptic": {"sample_tiles": 0.25, "sample_pixels": 200}})
+    with open_scene(tiny_scene) as scene:
+        frame = next(iter(scene))
+        core = SlamCore(cfg, scene.intrinsics)
+        lifter = PanopticLifter(cfg, scene.intrinsics, scene.categories, core.gmap)
+    tgt = lifter._target(frame.pseudo_labels, np.eye(4))
+    assert len(tgt.occupied) == 12  # 64x48 in 16-pixel tiles, every one labelled
+    for _ in range(5):
+        pick, tiles = lifter._sample(tgt)
+        assert tiles.shape == (3, 4) and int(tiles.sum()) == 3  # ceil(0.25 * 12)
+        assert len(pick) == 200 and len(set(pick.tolist())) == 200
+        px = tgt.pixels[pick]
+        assert bool(tiles[px // 64 // 16, px % 64 // 16].all())

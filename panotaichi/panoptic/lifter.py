@@ -14,6 +14,7 @@ post-processing; thing ids are region indices + 1, stable across views.
 
 from __future__ import annotations
 
+import math
 import time
 from typing import NamedTuple
 
@@ -21,6 +22,7 @@ import numpy as np
 import torch
 
 from panotaichi.config import Config
+from panotaichi.kernels.config import TILE
 from panotaichi.map.gaussians import GaussianMap
 from panotaichi.panoptic.head import PanopticHead
 from panotaichi.panoptic.inference import panoptic_inference
@@ -48,6 +50,8 @@ class _Target(NamedTuple):
     pixels: torch.Tensor  # (L,) flat indices of labelled pixels
     segment: torch.Tensor  # (L,) target index of each, in [0, G)
     classes: torch.Tensor  # (G,) class index
+    tile: torch.Tensor  # (L,) flat index of each pixel's render tile
+    occupied: torch.Tensor  # (M,) the tiles holding labelled pixels
 
 
 class PanopticLifter:
@@ -94,10 +98,13 @@ class PanopticLifter:
         remap = np.full(len(order_a), -1, dtype=np.int64)
         remap[kept] = np.arange(len(kept))
         pixels = np.nonzero(seg >= 0)[0]
+        w = labels.ids.shape[1]
+        tile = (pixels // w) // TILE * -(-w // TILE) + (pixels % w) // TILE
         dev = self.device
         return _Target(np.asarray(pose, np.float64), torch.from_numpy(pixels).to(dev),
                        torch.from_numpy(remap[seg[pixels]]).to(dev),
-                       torch.tensor(np.array(classes)[kept], dtype=torch.long, device=dev))
+                       torch.tensor(np.array(classes)[kept], dtype=torch.long, device=dev),
+                       torch.from_numpy(tile).to(dev), torch.from_numpy(np.unique(tile)).to(dev))
 
     def _semantic_optimizer(self) -> torch.optim.Adam:
         """Adam over the map's semantic leaves, rebuilt whenever the map re-made them (growth, pruning)."""
@@ -113,22 +120,40 @@ class PanopticLifter:
             ])
         return self._opt
 
-    def _render_semantic(self, pose: np.ndarray):
-        """Semantic layer at c2w `pose`, differentiable in the semantic parameters only; caller holds the lock."""
+    def _render_semantic(self, pose: np.ndarray, tiles: torch.Tensor | None = None):
+        """Semantic layer at c2w `pose` (only `tiles`, see `render`), differentiable in the semantic
+        parameters only; caller holds the lock."""
         snap = self.gmap.activated()
         snap = snap._replace(means=snap.means.detach(), colors=snap.colors.detach(),
                              radius=snap.radius.detach(), opacity=snap.opacity.detach())
-        return render_snapshot(snap, world_to_camera(snap.means, pose), self.intrinsics, layers="semantic")
+        return render_snapshot(snap, world_to_camera(snap.means, pose), self.intrinsics, layers="semantic",
+                               tiles=tiles)
+
+    def _sample(self, tgt: _Target) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(indices into tgt.pixels of the pixels a step scores, the tile mask to render or None).
+
+        With sample_tiles < 1 the pixels are drawn from a random share of the labelled tiles and
+        only those tiles are rendered: the render is most of a step's cost."""
+        pc = self.cfg.panoptic
+        if pc.sample_tiles >= 1.0:
+            return torch.randperm(len(tgt.pixels), generator=self.gen)[:pc.sample_pixels].to(self.device), None
+        m = len(tgt.occupied)
+        chosen = tgt.occupied[torch.randperm(m, generator=self.gen)[:max(1, math.ceil(pc.sample_tiles * m))]]
+        w, h = self.intrinsics.width, self.intrinsics.height
+        mask = torch.zeros(-(-h // TILE), -(-w // TILE), dtype=torch.bool, device=self.device)
+        mask.view(-1)[chosen] = True
+        cand = mask.view(-1)[tgt.tile].nonzero()[:, 0]
+        pick = cand[torch.randperm(len(cand), generator=self.gen)[:pc.sample_pixels].to(self.device)]
+        return pick, mask
 
     def _step(self, tgt: _Target):
-        sample = self.cfg.panoptic.sample_pixels
-        pick = torch.randperm(len(tgt.pixels), generator=self.gen)[:sample].to(self.device)
+        pick, tiles = self._sample(tgt)
         pixels, segment = tgt.pixels[pick], tgt.segment[pick]
         with self.gmap.lock:
             if self.gmap.n == 0:
                 return None
             opt = self._semantic_optimizer()
-            out = self._render_semantic(tgt.pose)
+            out = self._render_semantic(tgt.pose, tiles)
             sem = out.semantic.reshape(-1, 3)[pixels]  # (P,3)
             mask_logits, class_logits = self.head(sem)
             masks = torch.zeros(len(pixels), len(tgt.classes), device=self.device)

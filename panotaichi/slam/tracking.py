@@ -35,11 +35,12 @@ class TrackResult(NamedTuple):
 
 
 def render_snapshot(snap: MapSnapshot, means_cam: torch.Tensor, intr: Intrinsics, layers: str = "color",
-                    tile: int = TILE):
-    """Render a snapshot whose centres are already in the camera frame: means_cam (N,3)."""
+                    tile: int = TILE, tiles: torch.Tensor | None = None):
+    """Render a snapshot whose centres are already in the camera frame: means_cam (N,3); tiles: see
+    `render`."""
     K = torch.as_tensor(intr.K, dtype=means_cam.dtype, device=means_cam.device)
     return render(means_cam, snap.colors, snap.radius, snap.opacity, snap.sem, snap.sem_radius,
-                  snap.sem_opacity, K, intr.width, intr.height, layers=layers, tile=tile)
+                  snap.sem_opacity, K, intr.width, intr.height, layers=layers, tile=tile, tiles=tiles)
 
 
 def near_view(snap: MapSnapshot, base: torch.Tensor, intr: Intrinsics, margin: float
