@@ -5,11 +5,17 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 
 import pytest
 
 from panotaichi.cli import main
 from panotaichi.geometry import read_tum_trajectory
+from tests.conftest import ROOT
 from tests.test_pipeline_fakes import tiny_scene
 from tests.test_stream import FAST
 
@@ -65,3 +71,41 @@ def test_batch_two_complete_one_failed_then_rerun_skips_them(tmp_path, capsys):
     assert rows["c"]["status"] == "failed"
     log = (out / "c" / "stream.log").read_text()
     assert log.count("=== batch") == 2 and "--resume" in log.split("=== batch")[-1]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig, said", [(signal.SIGINT, "interrupted"), (signal.SIGTERM, "terminated (SIGTERM)")])
+def test_stopped_batch_writes_checkpoints_then_resumes(tmp_path, sig, said):
+    """Ctrl-C to the batch's process group (a terminal's) or SIGTERM to the batch: every running
+    stream stops with its checkpoint, the batch exits 130 saying what finished; the same command
+    then resumes both scenes to the end."""
+    scenes = [tiny_scene(tmp_path / f"s{i}", frames=30, size="40x30", seed=i) for i in (1, 2)]
+    out = tmp_path / "batch"
+    argv = [sys.executable, "-m", "panotaichi", "batch", *map(str, scenes), "--out", str(out), *FAST]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+                            start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        trajs = [out / f"s{i}" / "trajectory.txt" for i in (1, 2)]
+        if any(t.is_file() and len(t.read_text().splitlines()) >= 3 for t in trajs):
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.stdout.read()
+    if sig == signal.SIGINT:
+        os.killpg(proc.pid, sig)
+    else:
+        proc.send_signal(sig)
+    text, _ = proc.communicate(timeout=400)
+    assert proc.returncode == 130, text
+    assert f"{said}: stopping 2 running scenes" in text and "stopped; finished: none" in text, text
+    for i in (1, 2):
+        m = json.loads((out / f"s{i}" / "metrics.json").read_text())
+        assert m["status"] == "interrupted" and 1 <= m["frames"] < 30, m
+        assert (out / f"s{i}" / "checkpoint.pt").is_file()
+    assert [r["status"] for r in list(_rows(out).values())[:2]] == ["interrupted", "interrupted"]
+
+    assert main(["batch", *map(str, scenes), "--out", str(out), *FAST]) == 0
+    rows = _rows(out)
+    assert [(rows[f"s{i}"]["status"], rows[f"s{i}"]["this_batch"], rows[f"s{i}"]["frames"]) for i in (1, 2)] == \
+        [("complete", "resume", "30")] * 2

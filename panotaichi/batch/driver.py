@@ -8,8 +8,10 @@ a rerun of the batch resumes what stopped.
 from __future__ import annotations
 
 import logging
+import signal
 import socket
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -104,65 +106,103 @@ def _running(jobs: dict, pending: set) -> int:
     return n
 
 
+_caught: list[str] = []  # the name of the signal that stopped the batch (Ray's calls may rewrap the exception)
+
+
+def _stop_on(*signums) -> dict:
+    """SIGTERM / SIGHUP raise KeyboardInterrupt (once) in the main thread, as Ctrl-C does;
+    returns the handlers to restore."""
+    def handler(signum, _frame):
+        for s in signums:  # once: a second one while stopping is ignored
+            signal.signal(s, signal.SIG_IGN)
+        _caught.append(signal.Signals(signum).name)
+        raise KeyboardInterrupt(_caught[-1])
+
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    return {s: signal.signal(s, handler) for s in signums}
+
+
 def run_jobs(jobs: list[Job], on_result: Callable[[Job, dict], None], done0: int = 0, total: int | None = None,
              progress: bool = True) -> tuple[list[dict], bool]:
     """Run the jobs as Ray tasks; `on_result(job, result)` as each ends. Returns the results and
-    whether Ctrl-C stopped the batch (then the running runs were stopped as Ctrl-C stops a stream,
-    and jobs not started have the result status "not started")."""
-    ray = import_ray()
-    task = ray.remote(run_scene)
-    by_ref = {task.options(num_cpus=j.cpus, num_gpus=j.gpus, max_retries=0, name=f"stream {j.name}").remote(j): j
-              for j in jobs}
-    pending, results = set(by_ref), []
-    counts = {"done": done0, "failed": 0}
-    total = len(jobs) + done0 if total is None else total
-    bar = tqdm(total=total, initial=done0, desc="batch", unit="scene", file=sys.stderr, disable=not progress,
-               dynamic_ncols=True)
+    whether Ctrl-C (or SIGTERM / SIGHUP) stopped the batch: then the running scenes were stopped
+    as Ctrl-C stops a stream, and those not started have the status "not started"."""
+    batch = _Tasks(jobs, on_result, done0, len(jobs) + done0 if total is None else total, progress)
+    _caught.clear()
+    previous = _stop_on(signal.SIGTERM, signal.SIGHUP)  # SLURM, timeout, a closed terminal: as Ctrl-C
+    try:
+        try:
+            batch.wait()
+            return batch.results, False
+        except KeyboardInterrupt:
+            what = f"terminated ({_caught[-1]})" if _caught else "interrupted"
+            tqdm.write(f"{what}: stopping {batch.running()} running scenes (each writes its checkpoint first); "
+                       f"Ctrl-C again to kill them", file=sys.stderr)
+        batch.stop()
+        return batch.results, True
+    finally:
+        batch.bar.close()
+        for s, h in previous.items():
+            signal.signal(s, h)
 
-    def finish(ref, result):
-        job = by_ref[ref]
-        results.append(result)
-        if result["status"] in counts or result["status"] == "complete":
-            counts["done" if result["status"] == "complete" else result["status"]] += 1
-        bar.update(1)
-        on_result(job, result)
 
-    def collect(ready):
+class _Tasks:
+    """The batch's Ray tasks, their results as they end, the progress bar."""
+
+    def __init__(self, jobs, on_result, done0: int, total: int, progress: bool):
+        self.ray = ray = import_ray()
+        task = ray.remote(run_scene)
+        self.jobs = {task.options(num_cpus=j.cpus, num_gpus=j.gpus, max_retries=0, name=f"stream {j.name}")
+                     .remote(j): j for j in jobs}
+        self.pending, self.results, self.on_result = set(self.jobs), [], on_result
+        self.done, self.failed = done0, 0
+        self.bar = tqdm(total=total, initial=done0, desc="batch", unit="scene", file=sys.stderr,
+                        disable=not progress, dynamic_ncols=True)
+
+    def running(self) -> int:
+        return _running(self.jobs, self.pending)
+
+    def _finish(self, ref, result: dict) -> None:
+        self.pending.discard(ref)
+        self.results.append(result)
+        self.done += result["status"] == "complete"
+        self.failed += result["status"] == "failed"
+        self.bar.update(1)
+        self.on_result(self.jobs[ref], result)
+
+    def _collect(self, ready) -> None:
         for ref in ready:
-            pending.discard(ref)
+            name = self.jobs[ref].name
             try:
-                result = ray.get(ref)
-            except ray.exceptions.TaskCancelledError:
-                result = {"name": by_ref[ref].name, "status": "not started", "error": "the batch was stopped first"}
+                result = self.ray.get(ref)
+            except self.ray.exceptions.TaskCancelledError:
+                result = {"name": name, "status": "not started", "error": "the batch was stopped first"}
             except Exception as e:  # the worker died (OOM killer, a node lost): the run folder keeps what it did
                 text = str(e).strip().splitlines()
-                result = {"name": by_ref[ref].name, "status": "failed",
+                result = {"name": name, "status": "failed",
                           "error": f"the Ray task failed: {type(e).__name__}" + (f": {text[-1]}" if text else "")}
-            finish(ref, result)
+            self._finish(ref, result)
 
-    try:
-        while pending:
-            ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
-            collect(ready)
-            bar.set_postfix_str(f"done {counts['done']}, running {_running(by_ref, pending)}, "
-                                f"failed {counts['failed']}", refresh=True)
-        bar.close()
-        return results, False
-    except KeyboardInterrupt:
-        tqdm.write(f"interrupted: stopping {_running(by_ref, pending)} running scenes (each writes its checkpoint "
-                   f"first); Ctrl-C again to kill them", file=sys.stderr)
-    for ref in pending:
-        ray.cancel(ref)
-    deadline = time.time() + STOP_GRACE_S + 30
-    try:
-        while pending and time.time() < deadline:
-            ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=1.0)
-            collect(ready)
-    except KeyboardInterrupt:
-        for ref in pending:
-            ray.cancel(ref, force=True)
-    for ref in list(pending):
-        pending.discard(ref)
-        finish(ref, {"name": by_ref[ref].name, "status": "interrupted", "error": "killed while stopping"})
-    bar.close()
-    return results, True
+    def wait(self) -> None:
+        while self.pending:
+            ready, _ = self.ray.wait(list(self.pending), num_returns=1, timeout=1.0)
+            self._collect(ready)
+            self.bar.set_postfix_str(f"done {self.done}, running {self.running()}, failed {self.failed}",
+                                     refresh=True)
+
+    def stop(self) -> None:
+        """Cancel every task (a running one stops its stream as Ctrl-C would) and wait for them;
+        Ctrl-C again kills them."""
+        for ref in self.pending:
+            self.ray.cancel(ref)
+        deadline = time.time() + STOP_GRACE_S + 30
+        try:
+            while self.pending and time.time() < deadline:
+                ready, _ = self.ray.wait(list(self.pending), num_returns=len(self.pending), timeout=1.0)
+                self._collect(ready)
+        except KeyboardInterrupt:
+            for ref in self.pending:
+                self.ray.cancel(ref, force=True)
+        for ref in list(self.pending):
+            self._finish(ref, {"name": self.jobs[ref].name, "status": "interrupted", "error": "killed while stopping"})

@@ -210,7 +210,7 @@ def run(args: argparse.Namespace) -> int:
     for r in others:
         print(f"  {r['scene']}: {r['status']}" + (f": {r['error']}" if r["error"] else ""))
     if interrupted:
-        print(f"panotaichi batch: interrupted; finished: {', '.join(complete) or 'none'}. Run the same command "
+        print(f"panotaichi batch: stopped; finished: {', '.join(complete) or 'none'}. Run the same command "
               f"again to resume the rest", file=sys.stderr)
         return 130
     return 0 if not others else 1
