@@ -6,7 +6,7 @@ import torch
 
 from panotaichi.errors import InputError
 from panotaichi.kernels import render
-from panotaichi.map import FIELDS, GaussianMap, MapFullError
+from panotaichi.map import FIELDS, GaussianMap, MapFullError, load_ply, save_ply
 from panotaichi.map.ply import SH_C0
 
 
@@ -76,8 +76,8 @@ def test_ply_roundtrip_renders_identically(tmp_path):
     means, colors, radius, opacity = _random_gaussians(40)
     gmap.add(means, colors, radius, opacity, sem=torch.rand(40, 3), sem_radius=radius * 1.5, sem_opacity=0.3)
     path = tmp_path / "map.ply"
-    gmap.save_ply(path)
-    back = GaussianMap.load_ply(path)
+    save_ply(gmap, path)
+    back = load_ply(path)
     assert back.n == 40
     for k in FIELDS:
         assert torch.allclose(back.param(k), gmap.param(k), atol=1e-6), k
@@ -97,16 +97,16 @@ def test_ply_errors_name_the_file(tmp_path):
     bad = tmp_path / "bad.ply"
     bad.write_bytes(b"not a ply")
     with pytest.raises(InputError, match="bad.ply"):
-        GaussianMap.load_ply(bad)
+        load_ply(bad)
     with pytest.raises(InputError, match="not found"):
-        GaussianMap.load_ply(tmp_path / "missing.ply")
+        load_ply(tmp_path / "missing.ply")
     gmap = GaussianMap()
     gmap.add(*_random_gaussians(5))
-    gmap.save_ply(tmp_path / "m.ply")
+    save_ply(gmap, tmp_path / "m.ply")
     data = (tmp_path / "m.ply").read_bytes()
     (tmp_path / "cut.ply").write_bytes(data[:-10])
     with pytest.raises(InputError, match="truncated"):
-        GaussianMap.load_ply(tmp_path / "cut.ply")
+        load_ply(tmp_path / "cut.ply")
 
 
 def test_state_dict_roundtrip():

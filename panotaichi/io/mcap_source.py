@@ -27,8 +27,7 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from panotaichi.errors import InputError
 from panotaichi.geometry import make_pose, quat_to_rotmat
-from panotaichi.io import cdr
-from panotaichi.io.cdr import Calibration, CompressedImage, Pose, RawImage
+from panotaichi.io.cdr import Calibration, CdrError, CompressedImage, Pose, RawImage, decode, header_stamp
 from panotaichi.io.images import ground_truth_pose, resize_color
 from panotaichi.io.layouts import Entry, Source, nearest_index
 from panotaichi.types import Intrinsics
@@ -146,7 +145,7 @@ class McapSource(Source):
         try:
             self._reader = make_reader(self._file)
             topics, poses = self._scan()
-        except (McapError, EOFError, struct.error, cdr.CdrError, ValueError, OSError) as e:
+        except (McapError, EOFError, struct.error, CdrError, ValueError, OSError) as e:
             # OSError: a seek before the start, in a file too short to hold a footer
             self._file.close()
             raise InputError(f"not a readable MCAP ({type(e).__name__}: {e})", path) from None
@@ -162,7 +161,7 @@ class McapSource(Source):
     def _decode(self, schema, channel, message):
         name = schema.name if schema is not None else ""
         if channel.message_encoding == "cdr":
-            return cdr.decode(name, message.data)
+            return decode(name, message.data)
         if channel.message_encoding == "protobuf":
             return _from_protobuf(name, self._protobuf(schema)(message.data))
         return None
@@ -190,7 +189,7 @@ class McapSource(Source):
             if t not in topics:
                 try:
                     topics[t] = _Topic(name, first=self._decode(schema, channel, message))
-                except Exception as e:  # cdr.CdrError, protobuf's DecodeError, ...
+                except Exception as e:  # CdrError, protobuf's DecodeError, ...
                     raise InputError(f"first message on {t} ({name}) does not decode: {e}", self.path) from None
             if name in CALIB_TYPES:
                 continue
@@ -209,7 +208,7 @@ class McapSource(Source):
         """Header time in ns; the log time when the header is unset or does not decode."""
         try:
             if channel.message_encoding == "cdr":
-                stamp = cdr.header_stamp(message.data)
+                stamp = header_stamp(message.data)
             else:
                 stamp = _stamp_ns(self._protobuf(schema)(message.data).timestamp)
         except Exception:  # the frame's own load reports what is wrong with it
@@ -275,7 +274,7 @@ class McapSource(Source):
             color = decode_color_msg(cmsg, f"{self.color_topic} at {e.timestamp:.6f}")
             depth = decode_depth_msg(self._fetch(self.depth_topic, e.depth),
                                      f"{self.depth_topic} at {e.timestamp:.6f}")
-        except (McapError, DecodeError, cdr.CdrError, ValueError, struct.error) as err:
+        except (McapError, DecodeError, CdrError, ValueError, struct.error) as err:
             raise InputError(f"{e.name}: {err}", self.path) from None
         if depth.shape != (self.intrinsics.height, self.intrinsics.width):
             raise InputError(f"{e.name}: depth is {depth.shape[1]}x{depth.shape[0]}, the camera "

@@ -184,14 +184,3 @@ class GaussianMap:
                 self.add_raw(d["fields"])
             else:
                 self._remake_params()
-
-    def save_ply(self, path) -> None:
-        from panotaichi.map.ply import save_ply
-
-        save_ply(self, path)
-
-    @classmethod
-    def load_ply(cls, path, max_gaussians: int | None = None, device: str = "cpu") -> "GaussianMap":
-        from panotaichi.map.ply import load_ply
-
-        return load_ply(path, max_gaussians=max_gaussians, device=device)

@@ -15,6 +15,7 @@ import torch
 
 from panotaichi.atomic import replacing
 from panotaichi.errors import InputError
+from panotaichi.map.gaussians import GaussianMap
 
 SH_C0 = 0.28209479177387814
 _STANDARD = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity",
@@ -25,7 +26,7 @@ _NUMPY = {"float": "f4", "float32": "f4", "double": "f8", "float64": "f8", "ucha
           "uint": "u4", "uint32": "u4", "int": "i4", "int32": "i4"}
 
 
-def save_ply(gmap, path) -> None:
+def save_ply(gmap: GaussianMap, path) -> None:
     """Write the map's first n Gaussians to `path` (see the module docstring)."""
     d = gmap.state_dict()["fields"]
     n = d["means"].shape[0]
@@ -87,8 +88,6 @@ def _read_table(path: Path) -> np.ndarray:
 def load_ply(path, max_gaussians: int | None = None, device: str = "cpu"):
     """Read a map.ply (ours or any 3DGS PLY: anisotropic scales become their mean in log space,
     missing semantic values copy the optical ones) into a new GaussianMap."""
-    from panotaichi.map.gaussians import GaussianMap
-
     path = Path(path)
     if not path.is_file():
         raise InputError("map file not found", path)

@@ -35,6 +35,7 @@ from panotaichi.errors import OutputError, UserError
 from panotaichi.eval.report import write_render
 from panotaichi.io import open_scene
 from panotaichi.io.labels import PanopticWriter
+from panotaichi.map import save_ply
 from panotaichi.pipeline.checkpoint import load_checkpoint, save_checkpoint
 from panotaichi.pipeline.runner import Runner, StageError, parse_fail_at
 from panotaichi.io.scene_record import check_resume, scene_record, write_record
@@ -335,7 +336,7 @@ def _finish(parts: _Parts, outcome: _Outcome, checkpoint, progress: bool) -> dic
     done = len(trajectory.rows) - outcome.offset
     attempt("the checkpoint", checkpoint)
     if trajectory.rows:
-        attempt("map.ply", lambda: core.gmap.save_ply(run_dir / "map.ply"))
+        attempt("map.ply", lambda: save_ply(core.gmap, run_dir / "map.ply"))
     if status == "complete" and trajectory.rows:
         attempt("the final renders", lambda: _final_outputs(run_dir, cfg, core, lifter, trajectory, parts.categories,
                                                            progress))
