@@ -19,7 +19,8 @@ from panotaichi.map import GaussianMap
 from panotaichi.slam.keyframes import Keyframes, View, view_of
 from panotaichi.slam.mapping import prune_mask
 from panotaichi.slam.pose import constant_velocity, quat_to_rotmat_torch, rotation_angle_deg
-from panotaichi.slam.tracking import downsampled, near_view, render_snapshot, track_frame
+from panotaichi.map.render import render_snapshot
+from panotaichi.slam.tracking import downsampled, near_view, track_frame
 from panotaichi.slam.pose import world_to_camera
 from panotaichi.synth.generate import synth_scene
 from panotaichi.types import Frame, Intrinsics, RenderOutput
@@ -218,6 +219,12 @@ def test_near_view_renders_what_the_whole_map_renders(frames):
         assert float(full.alpha.mean()) > 0.2  # the view sees the map (a third of it)
         for a, b in zip(full[:3], part[:3]):
             assert torch.allclose(a, b, atol=1e-6)
+    # no margin: exactly the Gaussians the kernels would draw at this pose
+    tight, tight_base = near_view(snap, base, intr, 0.0)
+    assert 0 < tight_base.shape[0] < sub_base.shape[0]
+    full, part = render_snapshot(snap, base, intr), render_snapshot(tight, tight_base, intr)
+    for a, b in zip(full[:3], part[:3]):
+        assert torch.equal(a, b)
 
 
 def test_downsampled_view_keeps_the_camera():

@@ -28,7 +28,7 @@ from panotaichi.panoptic.head import PanopticHead
 from panotaichi.panoptic.inference import panoptic_inference
 from panotaichi.panoptic.matching import LossWeights, matched_loss
 from panotaichi.slam.pose import world_to_camera
-from panotaichi.slam.tracking import render_snapshot
+from panotaichi.map.render import render_snapshot
 from panotaichi.stl import SpatialTemporalLifting
 from panotaichi.types import Category, Frame, Intrinsics, PanopticLabels, Segment
 

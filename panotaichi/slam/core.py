@@ -18,11 +18,12 @@ from panotaichi import backend
 from panotaichi.config import Config
 from panotaichi.errors import InputError
 from panotaichi.map.gaussians import GaussianMap, MapSnapshot
+from panotaichi.map.render import render_snapshot
 from panotaichi.slam.densify import densify_mask, gaussians_from_pixels
 from panotaichi.slam.keyframes import Keyframes, View, view_from_state, view_of, view_state
 from panotaichi.slam.mapping import map_window
 from panotaichi.slam.pose import constant_velocity, world_to_camera
-from panotaichi.slam.tracking import TrackResult, render_snapshot, track_frame
+from panotaichi.slam.tracking import TrackResult, track_frame
 from panotaichi.types import Frame, Intrinsics, RenderOutput
 
 

@@ -9,7 +9,7 @@ from panotaichi.map.gaussians import GEOMETRY_FIELDS, GaussianMap
 from panotaichi.slam.keyframes import View
 from panotaichi.slam.losses import masked_l1, ssim
 from panotaichi.slam.pose import world_to_camera
-from panotaichi.slam.tracking import render_snapshot
+from panotaichi.map.render import render_snapshot
 from panotaichi.types import Intrinsics
 
 

@@ -18,9 +18,10 @@ import torch.nn.functional as F
 
 from panotaichi.config import TrackingConfig
 from panotaichi.geometry import invert_pose, make_pose
-from panotaichi.kernels import render
-from panotaichi.kernels.config import NEAR, TILE
+from panotaichi.kernels.config import CULL_PAD, NEAR, TILE
+from panotaichi.kernels.project import cull_factor
 from panotaichi.map.gaussians import MapSnapshot
+from panotaichi.map.render import render_snapshot
 from panotaichi.slam.keyframes import View
 from panotaichi.slam.losses import masked_l1
 from panotaichi.slam.pose import quat_to_rotmat_torch, world_to_camera
@@ -34,21 +35,12 @@ class TrackResult(NamedTuple):
     seconds: float
 
 
-def render_snapshot(snap: MapSnapshot, means_cam: torch.Tensor, intr: Intrinsics, layers: str = "color",
-                    tile: int = TILE, tiles: torch.Tensor | None = None):
-    """Render a snapshot whose centres are already in the camera frame: means_cam (N,3); tiles: see
-    `render`."""
-    K = torch.as_tensor(intr.K, dtype=means_cam.dtype, device=means_cam.device)
-    return render(means_cam, snap.colors, snap.radius, snap.opacity, snap.sem, snap.sem_radius,
-                  snap.sem_opacity, K, intr.width, intr.height, layers=layers, tile=tile, tiles=tiles)
-
-
 def near_view(snap: MapSnapshot, base: torch.Tensor, intr: Intrinsics, margin: float
               ) -> tuple[MapSnapshot, torch.Tensor]:
     """The Gaussians that can reach the image while the camera moves by a tracking correction.
 
-    base (N,3): centres in the predicted camera. A Gaussian is kept when its widest possible
-    footprint (3.4 screen radii: the culling radius at opacity 0.99 is 3.33) comes within
+    base (N,3): centres in the predicted camera. A Gaussian is kept when its colour footprint
+    (the kernels' own culling radius, which tracking renders) comes within
     margin * max(width, height) pixels of the image, or when it lies near the camera plane
     (z in (-0.1 m, NEAR]), from where a small move could bring it in front. The rest cost
     projection and sorting on every iteration and never contribute: tracking renders a
@@ -60,8 +52,8 @@ def near_view(snap: MapSnapshot, base: torch.Tensor, intr: Intrinsics, margin: f
         zs = torch.where(front, z, torch.ones_like(z))
         u = intr.fx * base[:, 0] / zs + intr.cx
         v = intr.fy * base[:, 1] / zs + intr.cy
-        reach = 3.4 * 0.5 * (intr.fx + intr.fy) * torch.maximum(snap.radius, snap.sem_radius) / zs
-        reach = reach + margin * max(intr.width, intr.height) + 1.0  # + 1: the kernels' CULL_PAD
+        reach = cull_factor(snap.opacity) * (0.5 * (intr.fx + intr.fy) * snap.radius / zs) + CULL_PAD
+        reach = reach + margin * max(intr.width, intr.height)
         inside = (u + reach > 0) & (u - reach < intr.width - 1) & (v + reach > 0) & (v - reach < intr.height - 1)
         keep = torch.where(front, inside, z > -0.1).nonzero()[:, 0]
     if keep.numel() == base.shape[0]:
