@@ -140,9 +140,10 @@ def write_plot(path: Path, rows: list[dict], title: str) -> None:
             ax.axvline(avg[c.key], color="black", linestyle="--", linewidth=1)
         ax.set_title(f"{c.title} ({'lower' if c.lower_better else 'higher'} is better)", fontsize=10)
         ax.grid(axis="x", alpha=0.3)
+        ax.tick_params(axis="y", labelsize=8)
     for ax in list(axes.flat)[len(cols):]:
         ax.axis("off")
-    axes[0][0].set_yticks(ys, names, fontsize=8)
+    axes[0][0].set_yticks(ys, names)
     axes[0][0].invert_yaxis()
     fig.suptitle(f"{title} (dashed: mean of the complete scenes)", fontsize=11)
     fig.tight_layout()

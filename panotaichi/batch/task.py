@@ -99,7 +99,8 @@ def run_scene(job: Job) -> dict:
 
 
 def _stopped(metrics: dict | None) -> str:
-    done = f" after {metrics['frames']} frames" if metrics and metrics.get("frames") is not None else ""
+    n = metrics.get("frames") if metrics else None
+    done = "" if n is None else f" after {n} frame{'s' if n != 1 else ''}"
     return f"stopped{done}; the same batch command resumes it"
 
 
