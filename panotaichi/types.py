@@ -8,9 +8,14 @@ colour is uint8 RGB at the edges and float32 in [0, 1] inside.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
+
+if TYPE_CHECKING:  # the stages' result types, for annotations only (no import cycle)
+    from panotaichi.panoptic.lifter import LiftStats
+    from panotaichi.slam.core import MapResult
+    from panotaichi.slam.tracking import TrackResult
 
 
 @dataclass(frozen=True)
@@ -89,8 +94,21 @@ class PanopticLabels:
 
 
 @dataclass
+class FrameResults:
+    """What the pipeline's stages found for one frame, each filling its own fields in turn
+    (pipeline/stages.py); the inputs of the Frame stay as the reader made them."""
+
+    pose: np.ndarray | None = None  # (4,4) c2w float64: tracking's estimate
+    track: TrackResult | None = None
+    map: MapResult | None = None
+    lift: LiftStats | None = None  # None: not lifted (geometry only, or shed)
+    seconds: dict[str, float] = field(default_factory=dict)  # stage (or "<stage>_wait") -> wall s
+    events: list[tuple[str, str]] = field(default_factory=list)  # (level, text) for the .rrd's log
+
+
+@dataclass
 class Frame:
-    """One RGB-D frame as a reader yields it; later stages add to `extras`, never mutate inputs.
+    """One RGB-D frame as a reader yields it; the stages write into `results`, never the inputs.
 
     color (H,W,3) uint8 RGB; depth (H,W) float32 metres, 0 = invalid; pose_gt (4,4) float64
     camera-to-world or None. stored_color (h,w,3) uint8: the colour image as stored, at its own
@@ -108,7 +126,7 @@ class Frame:
     pseudo_labels: PanopticLabels | None = None
     gt_labels: PanopticLabels | None = None
     stored_color: np.ndarray | None = None
-    extras: dict = field(default_factory=dict)
+    results: FrameResults = field(default_factory=FrameResults)
 
     def with_(self, **changes) -> "Frame":
         return replace(self, **changes)

@@ -100,7 +100,7 @@ class Runner:
         if self.fail_at == (stage.name, frame.index):
             raise InjectedFailure(f"pipeline.fail_at={stage.name}:{frame.index}")
         out = stage.process(frame)
-        seconds = out.extras.setdefault("seconds", {})
+        seconds = out.results.seconds
         # A stage that waited on another reports the wait as "<name>_wait", apart from its work.
         seconds[stage.name] = time.perf_counter() - t0 - seconds.get(f"{stage.name}_wait", 0.0)
         return out
@@ -109,7 +109,7 @@ class Runner:
         t0 = time.perf_counter()
         frame = next(it, _END)
         if frame is not _END:
-            frame.extras.setdefault("seconds", {})["reader"] = time.perf_counter() - t0
+            frame.results.seconds["reader"] = time.perf_counter() - t0
             if self.fail_at == ("reader", frame.index):
                 raise InjectedFailure(f"pipeline.fail_at=reader:{frame.index}")
         return frame

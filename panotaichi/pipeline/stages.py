@@ -1,15 +1,15 @@
 """The stage objects of a run: segmentation, tracking, mapping, lifting, recording. The runner
 schedules them.
 
-Each stage reads what earlier stages put in `frame.extras` and adds its own:
+Each stage reads what earlier stages put in `frame.results` (types.FrameResults) and adds its own:
 
     segmentation  (with --segment) sets frame.pseudo_labels, writes RUN/panoptic_pred/
-    tracking   extras["pose"] (4,4) c2w, extras["track"] TrackResult
-    mapping    extras["map"] MapResult
-    lifting    extras["lift"] the lifter's result, or nothing (geometry-only runs)
+    tracking   results.pose (4,4) c2w, results.track TrackResult
+    mapping    results.map MapResult
+    lifting    results.lift LiftStats, or None (geometry-only runs, frames shed)
     recording  logs to the .rrd / MCAP, appends the trajectory, advances the progress bar
 
-Events for the recording's text log go to extras["events"] as (level, text): logging time in
+Events for the recording's text log go to results.events as (level, text): logging time in
 Rerun is per thread, so only the recording stage logs.
 """
 
@@ -27,10 +27,6 @@ from panotaichi.eval.metrics import ate_rmse, depth_l1, psnr
 from panotaichi.geometry import write_tum_trajectory
 from panotaichi.record.rerun_recorder import FrameLog, RerunRecorder
 from panotaichi.types import Frame
-
-
-def _events(frame: Frame) -> list:
-    return frame.extras.setdefault("events", [])
 
 
 def to_numpy(x) -> np.ndarray:
@@ -91,11 +87,11 @@ class TrackingStage:
         if self.clock is not None and self._prev is not None:
             t0 = time.perf_counter()
             self.clock.wait(self._prev)
-            frame.extras.setdefault("seconds", {})["tracking_wait"] = time.perf_counter() - t0
+            frame.results.seconds["tracking_wait"] = time.perf_counter() - t0
         self._prev = frame.index
         res = self.core.track(frame)
-        frame.extras["pose"] = np.asarray(res.pose, dtype=np.float64)
-        frame.extras["track"] = res
+        frame.results.pose = np.asarray(res.pose, dtype=np.float64)
+        frame.results.track = res
         return frame
 
 
@@ -107,11 +103,11 @@ class MappingStage:
         self.clock = clock
 
     def process(self, frame: Frame) -> Frame:
-        res = self.core.map(frame, frame.extras["pose"])
-        frame.extras["map"] = res
+        res = self.core.map(frame, frame.results.pose)
+        frame.results.map = res
         if self.clock is not None:
             self.clock.mapped(frame.index)
-        ev = _events(frame)
+        ev = frame.results.events
         if res.is_keyframe:
             ev.append(("info", f"frame {frame.index}: keyframe, window of {len(res.window)} views"))
         if res.added:
@@ -139,14 +135,14 @@ class LiftingStage:
         self.max_skips = max_skips
 
     def skip(self, frame: Frame) -> Frame:
-        _events(frame).append(("debug", f"frame {frame.index}: lifting skipped (newer frames waited)"))
-        frame.extras.setdefault("seconds", {})[self.name] = 0.0
+        frame.results.events.append(("debug", f"frame {frame.index}: lifting skipped (newer frames waited)"))
+        frame.results.seconds[self.name] = 0.0
         return frame
 
     def process(self, frame: Frame) -> Frame:
-        res = frame.extras["map"]
+        res = frame.results.map
         if self.lifter is not None and res.window:
-            frame.extras["lift"] = self.lifter.lift(res.window)
+            frame.results.lift = self.lifter.lift(res.window)
         return frame
 
 
@@ -193,7 +189,7 @@ class RecordingStage:
 
     def process(self, frame: Frame) -> Frame:
         t0 = time.perf_counter()
-        pose = frame.extras["pose"]
+        pose = frame.results.pose
         color = depth = panoptic = None
         scalars = {}
         if frame.index % self.renders_every == 0:
@@ -203,21 +199,21 @@ class RecordingStage:
             scalars["quality/depth_l1_cm"] = depth_l1(depth, frame.depth) * 100
             if self.lifter is not None:
                 panoptic = self.lifter.render_panoptic(pose)
-        tr, mp = frame.extras.get("track"), frame.extras.get("map")
+        tr, mp = frame.results.track, frame.results.map
         if tr is not None:
             scalars["tracking/loss"] = tr.loss
             scalars["tracking/iterations"] = tr.iterations
         if mp is not None:
             scalars["map/gaussians"] = mp.n_gaussians
             scalars["mapping/loss"] = mp.loss
-        events = frame.extras.setdefault("events", [])
+        events = frame.results.events
         if self._last is not None and frame.index > self._last + 1:
             events.append(("warning", f"frames {self._last + 1}..{frame.index - 1} skipped (unreadable)"))
         self._last = frame.index
-        lift = frame.extras.get("lift")
+        lift = frame.results.lift
         if lift is not None:
             scalars["lifting/loss"] = lift.loss
-        for st, s in frame.extras.get("seconds", {}).items():
+        for st, s in frame.results.seconds.items():
             self.seconds.setdefault(st, []).append(s)
             scalars[f"time/{st}_ms"] = s * 1000.0
         if frame.pose_gt is not None:
