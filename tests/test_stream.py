@@ -21,7 +21,7 @@ from panotaichi.eval.metrics import ate_rmse
 from panotaichi.io import open_scene
 from panotaichi.geometry import read_tum_trajectory
 from panotaichi.pipeline.checkpoint import load_checkpoint
-from panotaichi.record.readback import RrdContents, rerun_cli, verify_rrd
+from panotaichi.record.readback import RrdContents, has_footer, rerun_cli, verify_rrd
 from panotaichi.record.rerun_recorder import IMG
 from tests.conftest import ROOT
 from tests.test_pipeline_fakes import tiny_scene
@@ -381,6 +381,20 @@ def test_resume_of_a_complete_run_keeps_its_metrics(scene, tmp_path, capsys):
     assert main(["stream", str(scene), "--resume", str(run_dir), *FAST]) == 2
     assert "the run is complete already (3 frames): nothing to resume" in capsys.readouterr().err
     assert (run_dir / "metrics.json").read_text() == before
+
+
+def test_resume_after_a_kill_in_the_final_outputs_writes_them(scene, tmp_path, capsys):
+    """The checkpoint holds every frame but the run died writing its outputs: --resume finishes it."""
+    run_dir = tmp_path / "r"
+    assert main(["stream", str(scene), "--out", str(run_dir), "--max-frames", "3", "--no-panoptic", *FAST]) == 0
+    (run_dir / "metrics.json").unlink()
+    (run_dir / "map.ply").unlink()
+    shutil.rmtree(run_dir / "renders")
+    assert main(["stream", str(scene), "--resume", str(run_dir), *FAST]) == 0
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["status"] == "complete" and metrics["frames"] == 3 and metrics["frames_this_session"] == 0
+    assert (run_dir / "map.ply").is_file() and len(list((run_dir / "renders").glob("*"))) > 0
+    assert has_footer(run_dir / "recording.rrd")
 
 
 def test_no_panoptic_does_not_read_the_labels(scene, tmp_path):
