@@ -83,7 +83,7 @@ def test_foxglove_mcap_roundtrip(tmp_path, compressed):
 
 
 def test_mcap_labels_and_options(tmp_path):
-    path = write_foxglove(tmp_path / "rec.mcap", make_frames(6))
+    write_foxglove(tmp_path / "rec.mcap", make_frames(6))
     write_labels(tmp_path, [f"frame{i:06d}" for i in range(6)])
     scene = open_scene(tmp_path, ReaderConfig(start=1, stride=2, size="16x12"))
     assert len(scene) == 3 and scene.has_gt_labels

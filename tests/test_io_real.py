@@ -130,7 +130,7 @@ def test_tum_fr1_xyz_short_run(tmp_path, frames):
     """`stream` on the real TUM frames, geometry only, at 160x120 on the CPU budget for real data
     (37 frames: ATE 0.85 cm on the 2-core machine)."""
     from panotaichi.cli import main
-    from panotaichi.eval.metrics import ate_rmse
+    from panotaichi.eval.trajectory import ate_rmse
     from panotaichi.geometry import read_tum_trajectory
     from tests.conftest import ROOT
 

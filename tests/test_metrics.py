@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from panotaichi.eval import metrics as M
+from panotaichi.eval.image import depth_l1, psnr, ssim
+from panotaichi.eval.panoptic import ConfusionAccumulator, IdConsistencyAccumulator, PanopticAccumulator, ScenePanopticAccumulator, id_agreement
+from panotaichi.eval.trajectory import associate, ate_rmse, trajectory_errors, umeyama
 from panotaichi.geometry import make_pose, read_tum_trajectory, write_tum_trajectory
 from panotaichi.types import Category, PanopticLabels, Segment
 
@@ -33,10 +35,10 @@ def random_trajectory(rng, n):
 
 def test_associate_exact_nearest_and_unique():
     ref = np.array([0.0, 1.0, 2.0, 3.0])
-    ie, ir = M.associate(np.array([0.0, 2.0, 5.0]), ref, max_diff=0.0)
+    ie, ir = associate(np.array([0.0, 2.0, 5.0]), ref, max_diff=0.0)
     assert ie.tolist() == [0, 1] and ir.tolist() == [0, 2]
     # 1.004 and 0.997 both want stamp 1.0: 0.997, the closer, keeps it; 2.02 is too far.
-    ie, ir = M.associate(np.array([1.004, 0.997, 2.02, 3.001]), ref[::-1], max_diff=0.01)
+    ie, ir = associate(np.array([1.004, 0.997, 2.02, 3.001]), ref[::-1], max_diff=0.01)
     assert ie.tolist() == [1, 3] and ir.tolist() == [2, 0]
 
 
@@ -45,11 +47,11 @@ def test_umeyama_recovers_random_se3_and_sim3():
     src = rng.normal(size=(50, 3))
     R = Rotation.random(random_state=1).as_matrix()
     t = rng.normal(size=3)
-    R_est, t_est, s = M.umeyama(src, src @ R.T + t)
+    R_est, t_est, s = umeyama(src, src @ R.T + t)
     np.testing.assert_allclose(R_est, R, atol=1e-10)
     np.testing.assert_allclose(t_est, t, atol=1e-10)
     assert s == 1.0
-    R_est, t_est, s = M.umeyama(src, 2.5 * src @ R.T + t, with_scale=True)
+    R_est, t_est, s = umeyama(src, 2.5 * src @ R.T + t, with_scale=True)
     np.testing.assert_allclose([s], [2.5], atol=1e-10)
     np.testing.assert_allclose(R_est, R, atol=1e-10)
 
@@ -80,7 +82,7 @@ def test_ate_matches_evo_on_perturbed_trajectory(tmp_path):
 
     t_ref, p_ref = read_tum_trajectory(tmp_path / "gt.txt")
     t_est, p_est = read_tum_trajectory(tmp_path / "est.txt")
-    out = M.trajectory_errors(t_est, p_est, t_ref, p_ref, max_diff=0.01)
+    out = trajectory_errors(t_est, p_est, t_ref, p_ref, max_diff=0.01)
     assert out["pairs"] == len(keep)
     assert abs(out["ate_rmse_cm"] / 100 - evo_rmse) < 1e-6
     assert out["ate_rmse_unaligned_cm"] > 50  # the offset is metres
@@ -90,10 +92,10 @@ def test_ate_matches_evo_on_perturbed_trajectory(tmp_path):
 def test_ate_is_zero_for_identical_and_rms_not_mean():
     rng = np.random.default_rng(4)
     p = rng.normal(size=(10, 3))
-    assert M.ate_rmse(p, p) < 1e-12
+    assert ate_rmse(p, p) < 1e-12
     q = p.copy()
     q[0, 0] += 3.0  # one error of 3 among 10: RMS sqrt(0.9) unaligned, mean would be 0.3
-    assert M.ate_rmse(q, p, align=False) == pytest.approx(np.sqrt(9 / 10))
+    assert ate_rmse(q, p, align=False) == pytest.approx(np.sqrt(9 / 10))
 
 
 # --- images and depth ---------------------------------------------------------------------
@@ -102,12 +104,12 @@ def test_ate_is_zero_for_identical_and_rms_not_mean():
 def test_psnr_known_mse_and_mask():
     gt = np.zeros((4, 4, 3))
     pred = np.full((4, 4, 3), 0.1)
-    assert M.psnr(pred, gt) == pytest.approx(20.0)
+    assert psnr(pred, gt) == pytest.approx(20.0)
     mask = np.zeros((4, 4), bool)
     mask[0, 0] = True
     pred[1:, :] = 0.9
-    assert M.psnr(pred, gt, mask) == pytest.approx(20.0)
-    assert M.psnr(gt, gt) == float("inf")
+    assert psnr(pred, gt, mask) == pytest.approx(20.0)
+    assert psnr(gt, gt) == float("inf")
 
 
 def ssim_direct(x, y):
@@ -130,25 +132,25 @@ def test_ssim_identical_and_direct_formula():
     rng = np.random.default_rng(5)
     x = rng.uniform(size=(14, 13, 3))
     y = np.clip(x + rng.normal(0, 0.1, x.shape), 0, 1)
-    assert M.ssim(x, x) == pytest.approx(1.0, abs=1e-12)
+    assert ssim(x, x) == pytest.approx(1.0, abs=1e-12)
     want = np.mean([ssim_direct(x[..., c], y[..., c]) for c in range(3)])
-    assert M.ssim(x, y) == pytest.approx(want, abs=1e-9)
-    assert M.ssim(x[..., 0], y[..., 0]) == pytest.approx(ssim_direct(x[..., 0], y[..., 0]), abs=1e-9)
-    assert M.ssim(x, y) < 0.95
+    assert ssim(x, y) == pytest.approx(want, abs=1e-9)
+    assert ssim(x[..., 0], y[..., 0]) == pytest.approx(ssim_direct(x[..., 0], y[..., 0]), abs=1e-9)
+    assert ssim(x, y) < 0.95
 
 
 def test_depth_l1_counts_empty_render_pixels():
     gt = np.array([[1.0, 2.0], [0.0, 4.0]])
     pred = np.array([[1.5, 0.0], [9.0, 4.0]])  # pixel (1,0) has no GT: ignored
-    assert M.depth_l1(pred, gt) == pytest.approx((0.5 + 2.0 + 0.0) / 3)
-    assert np.isnan(M.depth_l1(pred, np.zeros((2, 2))))
+    assert depth_l1(pred, gt) == pytest.approx((0.5 + 2.0 + 0.0) / 3)
+    assert np.isnan(depth_l1(pred, np.zeros((2, 2))))
 
 
 # --- mIoU ---------------------------------------------------------------------------------
 
 
 def test_miou_one_confusion_over_frames_void_and_absent_classes():
-    acc = M.ConfusionAccumulator([1, 2, 3, 7])  # class 7 never appears: excluded
+    acc = ConfusionAccumulator([1, 2, 3, 7])  # class 7 never appears: excluded
     # frame 1: gt [1 1 2 -1], pred [1 2 2 3]; frame 2: gt [2 2 1 1], pred [2 -1 1 1]
     acc.update(np.array([[1, 1, 2, -1]]), np.array([[1, 2, 2, 3]]))
     acc.update(np.array([[2, 2, 1, 1]]), np.array([[2, -1, 1, 1]]))
@@ -162,7 +164,7 @@ def test_miou_one_confusion_over_frames_void_and_absent_classes():
 
 
 def test_pq_hand_computed_two_frames():
-    acc = M.PanopticAccumulator(CATS)
+    acc = PanopticAccumulator(CATS)
     # frame A: chair IoU 3/4 -> TP; wall 6/7 -> TP
     acc.update(labels([[1, 1, 1, 1, 2, 2, 2, 2, 2, 2]], {1: 1, 2: 2}),
                labels([[5, 5, 5, 6, 6, 6, 6, 6, 6, 6]], {5: 1, 6: 2}))
@@ -181,7 +183,7 @@ def test_pq_hand_computed_two_frames():
 
 
 def test_pq_void_pixels_leave_the_union():
-    acc = M.PanopticAccumulator(CATS)
+    acc = PanopticAccumulator(CATS)
     # gt void on cols 0-1; pred chair covers cols 0-4: inter 3, union 5+4-3-2 = 4 -> IoU 0.75.
     # Without the void rule the union would be 6 and IoU 0.5 (no match).
     acc.update(labels([[0, 0, 1, 1, 1, 1, 2, 2, 2, 2]], {1: 1, 2: 2}),
@@ -196,7 +198,7 @@ def test_pq_void_pixels_leave_the_union():
 
 
 def test_pq_crowd_regions():
-    acc = M.PanopticAccumulator(CATS)
+    acc = PanopticAccumulator(CATS)
     # gt crowd chair (id 3) on cols 0-4, chair id 1 on cols 5-9. Pred: chair 11 on cols 0-3
     # (inside the crowd: ignored), chair 12 on cols 5-9 (TP). The crowd itself is never a FN.
     acc.update(labels([[3, 3, 3, 3, 3, 1, 1, 1, 1, 1]], {3: (1, True), 1: 1}),
@@ -273,7 +275,7 @@ def test_pq_agrees_with_panopticapi_transcription_on_random_frames():
         psegs = {i: (gt.segments[i - 20].category_id if i - 20 in gt.segments else int(rng.choice([1, 2, 3])))
                  for i in range(20, 28)}
         frames.append((gt, labels(pred_ids, psegs)))
-    acc = M.PanopticAccumulator(CATS)
+    acc = PanopticAccumulator(CATS)
     for gt, pred in frames:
         acc.update(gt, pred)
     got = acc.result()["pq"]
@@ -282,8 +284,8 @@ def test_pq_agrees_with_panopticapi_transcription_on_random_frames():
 
 
 def test_scene_pq_needs_ids_consistent_across_frames():
-    per_frame, scene, scene_same = (M.PanopticAccumulator(CATS), M.ScenePanopticAccumulator(CATS),
-                                    M.ScenePanopticAccumulator(CATS))
+    per_frame, scene, scene_same = (PanopticAccumulator(CATS), ScenePanopticAccumulator(CATS),
+                                    ScenePanopticAccumulator(CATS))
     base = np.kron(np.arange(12).reshape(3, 4), np.ones((8, 8), int))  # 12 segments, 24x32
     gt_segs = {i: (1 if i < 6 else 3) for i in range(1, 12)}  # chairs and tables
     gt_segs[12] = 2
@@ -311,7 +313,7 @@ def test_scene_pq_equals_per_frame_pq_for_one_frame():
     gt = random_labels(rng, 20, 20, 5, [1, 2, 3], crowd_p=0.2)
     pred = random_labels(rng, 20, 20, 5, [1, 2, 3])
     # make stuff one segment per class in both, as scene PQ assumes
-    a, b = M.PanopticAccumulator(CATS), M.ScenePanopticAccumulator(CATS)
+    a, b = PanopticAccumulator(CATS), ScenePanopticAccumulator(CATS)
     for lab in (gt, pred):
         wall = [i for i, s in lab.segments.items() if s.category_id == 2]
         for i in wall[1:]:
@@ -323,7 +325,7 @@ def test_scene_pq_equals_per_frame_pq_for_one_frame():
 
 
 def test_pq_rejects_unknown_category():
-    acc = M.PanopticAccumulator(CATS)
+    acc = PanopticAccumulator(CATS)
     with pytest.raises(ValueError, match="not in the label set"):
         acc.update(labels([[1]], {1: 1}), labels([[1]], {1: 99}))
 
@@ -344,8 +346,8 @@ def test_id_consistency_consistent_and_relabelled():
         world_x.append(np.tile((cols - K[0, 2]) / K[0, 0] * 2.0 + 0.08 * k, (H, 1)))
     # stripe edges never fall on a pixel centre, so rounding cannot flip a label
     consistent = [np.digitize(x, np.linspace(-1.21, 1.79, 7)) + 1 for x in world_x]
-    acc_c = M.IdConsistencyAccumulator(K, gap=3)
-    acc_r = M.IdConsistencyAccumulator(K, gap=3)
+    acc_c = IdConsistencyAccumulator(K, gap=3)
+    acc_r = IdConsistencyAccumulator(K, gap=3)
     for ids, d, T in zip(consistent, depths, poses):
         acc_c.update(ids, d, T)
         # per-frame random ids (a permutation is still perfectly consistent after matching) ...
@@ -359,7 +361,7 @@ def test_id_consistency_consistent_and_relabelled():
     assert rc["pairs"] == 5 and rc["share"] == pytest.approx(1.0) and rc["share_any"] == pytest.approx(1.0)
     # An object missed (void) in every other view: the ids that remain still agree, but
     # share_any counts the pixels it leaves unlabelled in one view of a pair.
-    acc_v = M.IdConsistencyAccumulator(K, gap=3)
+    acc_v = IdConsistencyAccumulator(K, gap=3)
     for k, (ids, d, T) in enumerate(zip(consistent, depths, poses)):
         acc_v.update(np.where((ids == 4) & (k % 2 == 1), 0, ids), d, T)
     rv = acc_v.result()
@@ -369,7 +371,7 @@ def test_id_consistency_consistent_and_relabelled():
     # An occluder 1 m from the camera over columns 0-9, labelled with an id that changes every
     # frame: the wall behind it is not co-visible, so it cannot count as a disagreement. Frame 4
     # is missing: its two pairs drop, the others stay.
-    acc_o = M.IdConsistencyAccumulator(K, gap=3)
+    acc_o = IdConsistencyAccumulator(K, gap=3)
     for k, (ids, d, T) in enumerate(zip(consistent, depths, poses)):
         if k == 4:
             continue
@@ -378,7 +380,7 @@ def test_id_consistency_consistent_and_relabelled():
         acc_o.update(ids, d, T, index=k)
     ro = acc_o.result()
     assert ro["pairs"] == 3 and ro["share"] == pytest.approx(1.0)
-    acc_n = M.IdConsistencyAccumulator(K, gap=3, rel_tol=1.0)  # depth test off: occluded pixels count
+    acc_n = IdConsistencyAccumulator(K, gap=3, rel_tol=1.0)  # depth test off: occluded pixels count
     for k, (ids, d, T) in enumerate(zip(consistent, depths, poses)):
         ids, d = ids.copy(), d.copy()
         ids[:, :10], d[:, :10] = 1 + 2 * (k % 3), 1.0
@@ -389,5 +391,5 @@ def test_id_consistency_consistent_and_relabelled():
 def test_id_agreement_is_permutation_invariant():
     a = np.array([1, 1, 2, 2, 3, 0])
     b = np.array([7, 7, 9, 9, 8, 5])
-    assert M.id_agreement(a, b) == (5, 5)
-    assert M.id_agreement(a, np.array([7, 7, 7, 7, 8, 5])) == (3, 5)
+    assert id_agreement(a, b) == (5, 5)
+    assert id_agreement(a, np.array([7, 7, 7, 7, 8, 5])) == (3, 5)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from panotaichi.config import Config, SynthConfig, apply_overrides
-from panotaichi.eval.metrics import PanopticAccumulator, ScenePanopticAccumulator
+from panotaichi.eval.panoptic import PanopticAccumulator, ScenePanopticAccumulator
 from panotaichi.io import open_scene
 from panotaichi.panoptic import PanopticLifter
 from panotaichi.slam.core import SlamCore

@@ -12,7 +12,7 @@ import pytest
 
 from panotaichi.cli import main
 from panotaichi.config import SegmentConfig
-from panotaichi.eval.metrics import PanopticAccumulator
+from panotaichi.eval.panoptic import PanopticAccumulator
 from panotaichi.io.labels import PanopticFolder
 from panotaichi.types import PanopticLabels, Segment
 from tests.conftest import require_shared

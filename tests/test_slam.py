@@ -10,7 +10,7 @@ import torch
 
 from panotaichi.config import Config, ReaderConfig, SynthConfig, TrackingConfig, apply_overrides
 from panotaichi.errors import InputError
-from panotaichi.eval.metrics import ate_rmse
+from panotaichi.eval.trajectory import ate_rmse
 from panotaichi.geometry import make_pose, quat_to_rotmat
 from panotaichi.io import open_scene
 from panotaichi.slam import SlamCore

@@ -17,7 +17,7 @@ import pytest
 import rerun_bindings
 
 from panotaichi.cli import main
-from panotaichi.eval.metrics import ate_rmse
+from panotaichi.eval.trajectory import ate_rmse
 from panotaichi.io import open_scene
 from panotaichi.geometry import read_tum_trajectory
 from panotaichi.pipeline.checkpoint import load_checkpoint

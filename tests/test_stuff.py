@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from panotaichi.config import ReaderConfig, SynthConfig
-from panotaichi.eval.metrics import PanopticAccumulator
+from panotaichi.eval.panoptic import PanopticAccumulator
 from panotaichi.io import open_scene
 from panotaichi.segment.stuff import STUFF_NAMES, geometric_stuff, segment_stuff
 from panotaichi.synth.generate import synth_intrinsics, synth_scene

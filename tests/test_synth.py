@@ -14,11 +14,10 @@ import pytest
 
 from panotaichi.cli import main
 from panotaichi.config import SynthConfig
-from panotaichi.eval.metrics import PanopticAccumulator
+from panotaichi.eval.panoptic import PanopticAccumulator
 from panotaichi.io import open_scene
 from panotaichi.synth import CATEGORY_BY_NAME, CATEGORY_DICT, CONFUSABLE
 from panotaichi.synth.camera_path import camera_path
-from panotaichi.synth.generate import synth_scene
 from panotaichi.synth.label_noise import pseudo_labels
 from panotaichi.synth.room import generate_room
 from panotaichi.types import Intrinsics, PanopticLabels, Segment

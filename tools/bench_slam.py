@@ -33,7 +33,8 @@ from tqdm import tqdm  # noqa: E402
 
 from panotaichi import backend  # noqa: E402
 from panotaichi.config import load_config, parse_set  # noqa: E402
-from panotaichi.eval.metrics import ate_rmse, depth_l1, psnr  # noqa: E402
+from panotaichi.eval.image import depth_l1, psnr  # noqa: E402
+from panotaichi.eval.trajectory import ate_rmse  # noqa: E402
 from panotaichi.io import open_scene  # noqa: E402
 from panotaichi.slam import SlamCore  # noqa: E402
 

@@ -22,7 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from panotaichi.config import ReaderConfig, SynthConfig
-from panotaichi.eval.metrics import PanopticAccumulator
+from panotaichi.eval.panoptic import PanopticAccumulator
 from panotaichi.io import open_scene
 from panotaichi.segment.stuff import STUFF_NAMES, StuffConfig, geometric_stuff
 from panotaichi.synth.generate import synth_scene

@@ -1,1 +1,2 @@
-"""Scoring: trajectory, image, depth and panoptic metrics (metrics.py) and the run report (report.py)."""
+"""Scoring: trajectory (trajectory.py), image and depth (image.py) and panoptic (panoptic.py)
+metrics, and the run report (report.py)."""

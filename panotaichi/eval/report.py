@@ -40,7 +40,9 @@ from tqdm import tqdm
 
 from panotaichi.config import EvalConfig, ReaderConfig
 from panotaichi.errors import InputError, UserError
-from panotaichi.eval import metrics as M
+from panotaichi.eval.image import MeanAccumulator, depth_l1, psnr, ssim
+from panotaichi.eval.panoptic import ConfusionAccumulator, IdConsistencyAccumulator, PanopticAccumulator, ScenePanopticAccumulator
+from panotaichi.eval.trajectory import trajectory_errors
 from panotaichi.geometry import read_tum_trajectory
 from panotaichi.io import open_scene
 from panotaichi.io.images import read_color, read_depth_png
@@ -100,16 +102,16 @@ class _LabelScores:
 
     def __init__(self, K, cfg: EvalConfig, with_geometry: bool):
         self.confusion = self.pq = self.pq_scene = None  # made with the first ground truth's label set
-        self.ids = M.IdConsistencyAccumulator(K, cfg.id_gap, cfg.covisible_depth_tol) if with_geometry else None
+        self.ids = IdConsistencyAccumulator(K, cfg.id_gap, cfg.covisible_depth_tol) if with_geometry else None
         self.frames = 0
 
     def update(self, frame: Frame, pred: PanopticLabels, where: Path) -> None:
         gt = frame.gt_labels
         if gt is not None:
             if self.pq is None:
-                self.confusion = M.ConfusionAccumulator(gt.categories)
-                self.pq = M.PanopticAccumulator(gt.categories)
-                self.pq_scene = M.ScenePanopticAccumulator(gt.categories)
+                self.confusion = ConfusionAccumulator(gt.categories)
+                self.pq = PanopticAccumulator(gt.categories)
+                self.pq_scene = ScenePanopticAccumulator(gt.categories)
             try:
                 self.confusion.update(gt.semantic(), pred.semantic())
                 self.pq.update(gt, pred)
@@ -195,7 +197,7 @@ def evaluate_run(run_dir: str | Path, scene_dir: str | Path, cfg_reader: ReaderC
         if why:
             log.warning("%s was %s: its scores compare two different scenes", run_dir, why)
         scores = _LabelScores(scene.intrinsics.K, cfg, scene.has_poses) if labels is not None else None
-        psnr, ssim, dl1 = M.MeanAccumulator(), M.MeanAccumulator(), M.MeanAccumulator()
+        psnr_acc, ssim_acc, dl1 = MeanAccumulator(), MeanAccumulator(), MeanAccumulator()
         stamps, poses, scored = [], [], 0
         for frame in _frames(scene, progress, "eval"):
             if frame.pose_gt is not None:
@@ -215,13 +217,13 @@ def evaluate_run(run_dir: str | Path, scene_dir: str | Path, cfg_reader: ReaderC
                 color = read_color(cpath)
                 _check_size(color.shape, frame, cpath)
                 img, gt_img = color / 255.0, frame.color / 255.0
-                psnr.add(M.psnr(img, gt_img))
-                ssim.add(M.ssim(img, gt_img))
+                psnr_acc.add(psnr(img, gt_img))
+                ssim_acc.add(ssim(img, gt_img))
                 used = True
             if dpath.is_file():
                 depth = read_depth_png(dpath, RENDER_DEPTH_SCALE)
                 _check_size(depth.shape, frame, dpath)
-                dl1.add(100.0 * M.depth_l1(depth, frame.depth))
+                dl1.add(100.0 * depth_l1(depth, frame.depth))
                 used = True
             scored += used
         if labels is not None and scores.frames == 0:
@@ -230,12 +232,12 @@ def evaluate_run(run_dir: str | Path, scene_dir: str | Path, cfg_reader: ReaderC
     if traj_path.is_file() and poses:
         t_est, p_est = read_tum_trajectory(traj_path)
         try:
-            ate = M.trajectory_errors(t_est, p_est, np.array(stamps), np.array(poses), cfg.max_time_diff)
+            ate = trajectory_errors(t_est, p_est, np.array(stamps), np.array(poses), cfg.max_time_diff)
         except ValueError as e:
             raise InputError(f"{e} (the run's timestamps should be the frames' own, FORMATS.md)", traj_path) from None
         out.update(ate_rmse_cm=ate["ate_rmse_cm"], ate_rmse_unaligned_cm=ate["ate_rmse_unaligned_cm"],
                    ate_pairs=ate["pairs"])
-    for key, acc in (("psnr", psnr), ("ssim", ssim), ("depth_l1_cm", dl1)):
+    for key, acc in (("psnr", psnr_acc), ("ssim", ssim_acc), ("depth_l1_cm", dl1)):
         if acc.mean() is not None:
             out[key] = acc.mean()
     if scores is not None:

@@ -23,7 +23,8 @@ import numpy as np
 
 from panotaichi.atomic import replacing
 from panotaichi.config import RecordConfig
-from panotaichi.eval.metrics import ate_rmse, depth_l1, psnr
+from panotaichi.eval.image import depth_l1, psnr
+from panotaichi.eval.trajectory import ate_rmse
 from panotaichi.geometry import write_tum_trajectory
 from panotaichi.record.rerun_recorder import FrameLog, RerunRecorder
 from panotaichi.types import Frame
