@@ -235,15 +235,18 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 # The budgets `stream --budget` chooses between (auto: cpu when Taichi runs on the CPU), a layer
 # between the dataset preset and --config. "paper" is the presets' settings as they are. "cpu"
 # is the cheapest that still tracks well on two cores: frames at most 320 px wide, a quarter to
-# a sixth of SplaTAM's iterations (the figures are in docs/PERFORMANCE.md), the map's renders
-# recorded every 5th frame; on real sensor data, more tracking iterations with a loss led by
-# depth (configs/cpu-fast-real.toml says why).
+# a sixth of SplaTAM's iterations (the figures are in docs/PERFORMANCE.md), half the lifting
+# steps, each scoring 2048 pixels of an eighth of the view's labelled tiles and rendering only
+# those tiles, the map's renders recorded every 5th frame; on
+# real sensor data, more tracking iterations with a loss led by depth (configs/cpu-fast-real.toml
+# says why).
 REAL_LAYOUTS = ("tum", "7scenes", "scannet", "mcap")
 BUDGETS = ("auto", "paper", "cpu")
 _CPU_BUDGET: dict[str, dict[str, Any]] = {
     "reader": {"max_width": 320},
     "tracking": {"iterations": 18, "coarse_iterations": 12},
     "mapping": {"iterations": 8},
+    "panoptic": {"iterations": 15, "sample_pixels": 2048, "sample_tiles": 0.125},
     "record": {"renders_every": 5},
 }
 _CPU_BUDGET_REAL: dict[str, dict[str, Any]] = {
