@@ -13,7 +13,7 @@ from panotaichi.batch import summary
 from panotaichi.batch.plan import COMPLETE, NEW, RESUME, read_list, run_names, run_state, unique_scenes
 from panotaichi.batch.task import error_line
 from panotaichi.cli import main
-from tests.test_pipeline_fakes import tiny_scene
+from tests.helpers.fakes import tiny_scene
 
 
 def test_list_file_names_and_duplicates(tmp_path):

@@ -16,8 +16,8 @@ import pytest
 from panotaichi.cli import main
 from panotaichi.geometry import read_tum_trajectory
 from tests.conftest import ROOT
-from tests.test_pipeline_fakes import tiny_scene
-from tests.test_stream import FAST
+from tests.helpers.fakes import tiny_scene
+from tests.helpers import FAST
 
 pytest.importorskip("ray", reason="ray is not installed (the batch extra: pip install 'panotaichi[batch]')")
 pytest.importorskip("matplotlib", reason="matplotlib is not installed (the batch extra)")

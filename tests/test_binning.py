@@ -8,7 +8,7 @@ from panotaichi import backend
 from panotaichi.kernels.autograd import project_and_bin
 from panotaichi.kernels.config import KernelConfig
 from panotaichi.kernels.tile_sort import DIGIT, SMALL
-from tests.test_kernels import PATHS, make_scene
+from tests.helpers.kernel_scenes import PATHS, make_scene
 
 
 def reference_lists(rect, z, tiles_x, n_tiles):

@@ -7,7 +7,7 @@ import json
 import pytest
 
 from panotaichi.cli import main
-from tests.test_io import K, make_frames, write_labels, write_replica
+from tests.helpers.scene_files import K, make_frames, write_labels, write_replica
 
 
 def test_info_json(tmp_path, capsys):

@@ -11,7 +11,7 @@ import pytest
 from panotaichi.errors import InputError
 from panotaichi.io import open_scene
 from panotaichi.io.labels import encode_ids
-from tests.test_io import make_frames, write_labels, write_replica, write_7scenes
+from tests.helpers.scene_files import make_frames, write_labels, write_replica, write_7scenes
 
 
 @pytest.fixture

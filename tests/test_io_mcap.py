@@ -18,8 +18,8 @@ from panotaichi.config import ReaderConfig
 from panotaichi.errors import InputError
 from panotaichi.geometry import rotmat_to_quat
 from panotaichi.io import cdr, detect_layout, open_scene
-from tests.test_io import K, make_frames, write_labels
-from tests.test_io_real import reprojection_error
+from tests.helpers.scene_files import K, make_frames, write_labels
+from tests.helpers.scene_files import reprojection_error
 
 T0 = 1_700_000_000  # seconds
 

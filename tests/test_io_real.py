@@ -7,28 +7,7 @@ from panotaichi.config import ReaderConfig
 from panotaichi.geometry import invert_pose
 from panotaichi.io import detect_layout, open_scene
 from tests.conftest import require_shared
-
-
-def reprojection_error(fa, fb) -> float:
-    """Median relative depth error of frame a's depth points moved into frame b by the GT poses."""
-    K = fa.intrinsics.K
-    H, W = fb.depth.shape
-    v, u = np.nonzero(fa.depth > 0)
-    z = fa.depth[v, u].astype(np.float64)
-    cam_a = np.linalg.inv(K) @ np.stack([u * z, v * z, z])  # (3,N)
-    world = fa.pose_gt[:3, :3] @ cam_a + fa.pose_gt[:3, 3:]
-    w2b = invert_pose(fb.pose_gt)
-    cam_b = w2b[:3, :3] @ world + w2b[:3, 3:]
-    front = cam_b[2] > 0.05
-    uvw = K @ cam_b[:, front]
-    ub = np.round(uvw[0] / uvw[2]).astype(int)
-    vb = np.round(uvw[1] / uvw[2]).astype(int)
-    inside = (ub >= 0) & (ub < W) & (vb >= 0) & (vb < H)
-    zb = cam_b[2, front][inside]
-    measured = fb.depth[vb[inside], ub[inside]]
-    ok = measured > 0
-    assert ok.sum() > 0.2 * len(z), "too little overlap to test the poses"
-    return float(np.median(np.abs(zb[ok] - measured[ok]) / measured[ok]))
+from tests.helpers.scene_files import reprojection_error
 
 
 def test_7scenes_redkitchen():

@@ -6,7 +6,7 @@ import torch
 from panotaichi.kernels import render, render_dense
 from panotaichi.kernels.config import KernelConfig
 from panotaichi.kernels.rasterize import band_rows
-from tests.test_kernels import PATHS, assert_forward_matches, assert_stopping_fires, make_scene, opaque_wall_scene
+from tests.helpers.kernel_scenes import PATHS, assert_forward_matches, assert_stopping_fires, make_scene, opaque_wall_scene
 
 NAMES = ("means_cam", "rgb", "radius", "opacity", "sem", "sem_radius", "sem_opacity", "K")
 

@@ -22,7 +22,7 @@ from panotaichi.pipeline import Runner, StageError, run
 from panotaichi.pipeline.checkpoint import load_checkpoint
 from panotaichi.record.readback import RrdContents, verify_rrd
 from panotaichi.record.rerun_recorder import IMG
-from tests.test_pipeline_fakes import factories, fake_pose, tiny_scene
+from tests.helpers.fakes import factories, fake_pose, tiny_scene
 
 N = 8
 
@@ -256,7 +256,7 @@ def test_threaded_runner_sheds_load_of_a_slow_stage_that_may():
 def test_slow_lifting_is_shed_in_a_threaded_run(scene, tmp_path):
     """With a lifter slower than tracking and mapping, a threaded run lifts fewer frames (always
     the last), logs the skips as events, and still records every frame; --sequential lifts all."""
-    from tests.test_pipeline_fakes import FakeLifter
+    from tests.helpers.fakes import FakeLifter
 
     class SlowLifter(FakeLifter):
         def lift(self, window):

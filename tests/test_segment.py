@@ -18,8 +18,8 @@ from panotaichi.io import open_scene
 from panotaichi.io.labels import PanopticFolder
 from panotaichi.segment import Detection, FrameLabeler, check_labels, make_segmenter, paint
 from panotaichi.types import Category, PanopticLabels, Segment
-from tests.test_pipeline_fakes import tiny_scene
-from tests.test_stream import FAST
+from tests.helpers.fakes import tiny_scene
+from tests.helpers import FAST
 
 CATS = {1: Category(1, "box", True), 2: Category(2, "chair", True)}
 

@@ -24,10 +24,9 @@ from panotaichi.pipeline.checkpoint import load_checkpoint
 from panotaichi.record.readback import RrdContents, has_footer, rerun_cli, verify_rrd
 from panotaichi.record.rerun_recorder import IMG
 from tests.conftest import ROOT
-from tests.test_pipeline_fakes import tiny_scene
+from tests.helpers import FAST
+from tests.helpers.fakes import tiny_scene
 
-FAST = ["--arch", "cpu", "--no-progress", "--set", "tracking.iterations=4", "--set", "mapping.iterations=4",
-        "--set", "mapping.window=2", "--set", "record.renders_every=1"]
 
 
 @pytest.fixture(scope="module")
@@ -252,7 +251,7 @@ def test_cpu_budget_below_config_and_options(tmp_path):
     assert (mine.tracking.iterations, mine.mapping.iterations) == (25, 3)
     with open_scene(wide, mine.reader) as s:
         assert (s.intrinsics.width, s.intrinsics.height) == (160, 120)
-    from tests.test_io import make_frames, write_7scenes
+    from tests.helpers.scene_files import make_frames, write_7scenes
 
     seven = write_7scenes(tmp_path / "seven", make_frames(2))
     real = build_config(parse(["stream", str(seven)]), budget="cpu")  # sensor data: more tracking, led by depth
