@@ -12,6 +12,8 @@ from panotaichi.kernels.config import NOT_STOPPED, KernelConfig
 from tests.helpers.kernel_scenes import (FIELDS, PATHS, assert_forward_matches, assert_stopping_fires, make_scene,
                                          opaque_wall_scene)
 
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
 def test_random_scene_odd_size(pixel_threads):
     tensors, K = make_scene(600, seed=1)
     out, _ = assert_forward_matches(tensors, K, 37, 27, pixel_threads)  # not tile multiples
