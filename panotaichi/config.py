@@ -96,7 +96,7 @@ class PanopticConfig:
     enabled: bool = True
     num_regions: int = 64  # N
     hidden: int = 64  # H
-    weight_ce: float = 1.0  # lambda_3 .. lambda_5 of Eq. 14 (lambda_1, 2: mapping.color_weight, depth_weight)
+    weight_ce: float = 1.0  # lambda_3 .. lambda_5 of Eq. 13 (lambda_1, 2: mapping.color_weight, depth_weight)
     weight_dice: float = 1.0
     weight_focal: float = 20.0
     warmup_iterations: int = 100

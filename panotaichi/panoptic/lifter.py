@@ -5,7 +5,7 @@ frame first, then the keyframes that overlap it most). Its first `stl.frames` vi
 pseudo-labels are refined by STL (`panotaichi.stl`), then the Gaussians' semantic parameters
 (embedding, semantic radius, semantic opacity) and the panoptic head are optimised for a few
 iterations on those T frames: each iteration renders the semantic layer of one of them (round
-robin) and applies the matched CE + dice + focal losses of Eq. 14 (the colour and depth terms
+robin) and applies the matched CE + dice + focal losses of Eq. 13 (the colour and depth terms
 are the mapping stage's). The first `warmup_frames` frames get `warmup_iterations` each.
 
 `render_panoptic(pose)` renders the semantic layer, runs the head and MaskFormer's panoptic

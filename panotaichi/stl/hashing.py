@@ -93,7 +93,7 @@ def _lookup(keys: ti.types.ndarray(dtype=ti.i64, ndim=1), table: ti.types.ndarra
 def _voxel_keys(depth: ti.types.ndarray(dtype=ti.f32, ndim=3), c2w: ti.types.ndarray(dtype=ti.f32, ndim=3),
                 kinv: ti.types.ndarray(dtype=ti.f32, ndim=1), inv_voxel: ti.f32,
                 keys: ti.types.ndarray(dtype=ti.i64, ndim=1)):
-    # Eq. 12: P = E^-1 G^-1 d p, then quantise to the voxel grid
+    # Eq. 11: P = E^-1 G^-1 d p, then quantise to the voxel grid
     n_t, h, w = depth.shape[0], depth.shape[1], depth.shape[2]
     for t, r, c in ti.ndrange(n_t, h, w):
         d = depth[t, r, c]
@@ -300,7 +300,7 @@ class VoteTable:
 
 def majority_vote(slots: torch.Tensor, labels: torch.Tensor, n_voxels: int, views: torch.Tensor | None = None,
                   view_weights: torch.Tensor | None = None):
-    """Per-voxel winning label in one go (Eq. 13's mean of one-hot predictions, arg-maxed): see
+    """Per-voxel winning label in one go (Eq. 12's mean of one-hot predictions, arg-maxed): see
     VoteTable. Without `views` every point is its own view, i.e. one vote per pixel."""
     table = VoteTable(slots.device)
     if views is None:

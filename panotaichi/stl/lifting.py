@@ -1,9 +1,9 @@
-"""Spatial-Temporal Lifting (PanoSLAM Sec. 3.2, Eq. 12-13): pseudo-labels made to agree in 3D.
+"""Spatial-Temporal Lifting (PanoSLAM Sec. 3.2, Eq. 11-12): pseudo-labels made to agree in 3D.
 
 The T frames of the mapping window are back-projected with their depth, pose and intrinsics
-(Eq. 12) and quantised to voxels of size S_n in a Taichi hash table (`hashing.py`); pixels that
+(Eq. 11) and quantised to voxels of size S_n in a Taichi hash table (`hashing.py`); pixels that
 share a voxel are in correspondence and get the same label, the voxel's mean of the one-hot
-region predictions arg-maxed, i.e. its majority label (Eq. 13). Classes follow the regions.
+region predictions arg-maxed, i.e. its majority label (Eq. 12). Classes follow the regions.
 
 What the paper leaves open is how segment ids of different frames become comparable: a 2D model
 numbers its segments per frame. Here they are associated with *tracks*, frame by frame, oldest
@@ -119,7 +119,7 @@ class SpatialTemporalLifting:
                 tracks[t] = self._associate(frame.pseudo_labels, slots[t], bool(new[t]))
             self.voted.add(frame.index)
 
-        # Eq. 13: every voxel takes the majority track of the views that see it. A view votes
+        # Eq. 12: every voxel takes the majority track of the views that see it. A view votes
         # once: a keyframe in many windows would otherwise outvote the others in the memory.
         tk = time.perf_counter()
         if new.any():
