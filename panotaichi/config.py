@@ -212,7 +212,8 @@ class Config:
         return dataclasses.asdict(self)
 
 
-# Per-dataset presets (SplaTAM's settings where it has them).
+# Per-dataset presets: SplaTAM's settings for Replica, TUM and ScanNet; 7-Scenes, which SplaTAM
+# does not run, takes TUM's (the same Kinect-style sensor data); the synthetic scenes Replica's.
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "replica": {"tracking": {"iterations": 40}, "mapping": {"iterations": 60}},
     "synthetic": {"tracking": {"iterations": 40}, "mapping": {"iterations": 60}},
@@ -224,9 +225,9 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "tracking": {"iterations": 200, "lr_rotation": 2e-3, "lr_translation": 2e-3},
         "mapping": {"iterations": 30},
     },
-    "scannet": {
-        "tracking": {"iterations": 200, "lr_rotation": 2e-3, "lr_translation": 2e-3},
-        "mapping": {"iterations": 30},
+    "scannet": {  # SplaTAM's ScanNet settings
+        "tracking": {"iterations": 100, "lr_rotation": 5e-4, "lr_translation": 5e-4},
+        "mapping": {"iterations": 30, "window": 10},
     },
     "mcap": {},
 }
