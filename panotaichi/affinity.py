@@ -2,10 +2,9 @@
 
 Taichi's thread pool wakes its workers from the launching thread, which then sleeps, and Linux
 wakes them both on that thread's core; the second worker moves to the idle core only when the
-load balancer runs, about 4 ms later. So on this project's 2-core machine a parallel loop shorter
-than that ran on one core: equal tasks of 1, 2 and 4 ms in all took 0.98, 2.1 and 4.4 ms (CPU
-time / wall 0.98-1.01); with the workers pinned, 0.59, 1.18 and 2.2 ms (1.67-1.91). Binning and
-the projection are such loops, and every longer kernel lost its first few milliseconds.
+load balancer runs, about 4 ms later. So a parallel loop shorter than that ran on one core
+(figures: docs/PERFORMANCE.md, kernel design). Binning and the projection are such loops, and
+every longer kernel lost its first few milliseconds.
 """
 
 import os

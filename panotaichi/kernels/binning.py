@@ -5,11 +5,8 @@ list sorted by depth on its own (tile_sort.py). The counting sort is parallel: t
 cut into BIN_CHUNKS consecutive chunks; each chunk counts its pairs per tile, an exclusive prefix
 sum over (tile, chunk) gives every chunk its own cursor in every tile, and each chunk scatters in
 order, so each tile's list comes out in index order. Every pass reads the Gaussians in index
-order, one after another. This replaced a global depth sort of the Gaussians (torch.sort of the
-z bit patterns) followed by the counting sort in depth order: reading the tile rectangles in
-depth order was a cache miss per Gaussian, and the two gathers and the sort cost more than the
-per-tile sorts (in one process, before the stack histograms and the pinned workers: binning at
-320x240 4.3 -> 3.7 ms, at 640x480 16.2 -> 10.4 ms; tools/profile.py's figures are in the README).
+order, one after another, instead of in depth order, where each read was a cache miss (a global
+depth sort first cost more than the per-tile sorts: docs/PERFORMANCE.md, kernel design).
 The count pass rides in the projection kernel (project.py).
 
 GPU path: a few chunks would leave a GPU idle, so there the visible Gaussians are sorted by depth

@@ -41,9 +41,7 @@ TILE = 16  # tile side in pixels: 256 threads per GPU block, a 1 KiB float plane
 # only where an image has fewer tasks than MIN_CPU_TASKS, so that each thread's share of the
 # interleaved loop (tasks.py) still holds enough tasks to even out. Bands are not free: each
 # walks its tile's whole list and sets up its own box per Gaussian, and a Gaussian split over
-# bands needs atomic adds. They used to be how a 320x240 image got past Taichi's 512-iteration
-# chunks (1024 tasks); with the interleaved loop, fwd+bwd in one process, 2 bands vs none:
-# 74-83 vs 64-72 ms, the tracking variant 49-60 vs 37-39 ms.
+# bands needs atomic adds (two bands were slower at 320x240: docs/PERFORMANCE.md, kernel design).
 MIN_CPU_TASKS = 128
 LAYERS = ("both", "color", "semantic")  # values of render(..., layers=)
 

@@ -12,11 +12,8 @@ key span is 19-23 bits there. Per tile, in the tile's own stretch of the buffers
   pairs (a dense cluster beside a far outlier) gets a least-significant-digit radix sort of its
   own span; then one insertion sort over the whole tile mends the small buckets, where few
   inversions are left.
-Measured on the 2-core CPU, the 140k pairs of the 320x240 first frame: three LSD passes over
-every tile 3.6 ms of CPU time; this scheme 3.0 ms with its histograms in a scratch ndarray, 2.0
-ms (1.2 ms wall) with them on the stack (_count_pass). It replaced a global torch.sort of the
-Gaussians by depth, whose gathers into depth order (a cache miss per Gaussian) cost more than
-the sort (binning.py).
+Histograms live on the stack (_count_pass): cheaper than a scratch ndarray or three LSD passes
+over every tile (docs/PERFORMANCE.md, kernel design).
 """
 
 import functools
