@@ -1,5 +1,5 @@
 # The README's two quick-start commands are `make demo` and `make test`.
-.PHONY: setup demo test test-slow profile
+.PHONY: setup demo test test-slow lint profile
 
 setup:
 	./scripts/setup.sh
@@ -9,6 +9,10 @@ demo: setup
 
 test: setup
 	.venv/bin/python -m pytest -q
+
+lint: setup
+	.venv/bin/ruff check .
+	.venv/bin/ruff format --check .
 
 test-slow: setup
 	PANOTAICHI_SLOW=1 .venv/bin/python -m pytest -q

@@ -67,8 +67,7 @@ def launch(fn, *args, **kwargs):
     return fut.result()
 
 
-def _ti_init(arch: str, threads: int, offline_cache: bool, debug: bool,
-             pin_workers: bool) -> BackendInfo:
+def _ti_init(arch: str, threads: int, offline_cache: bool, debug: bool, pin_workers: bool) -> BackendInfo:
     import taichi as ti
 
     existing = affinity.thread_ids()
@@ -98,10 +97,11 @@ def _ti_init(arch: str, threads: int, offline_cache: bool, debug: bool,
     got = ti.lang.impl.current_cfg().arch
     name = {ti.x64: "cpu", ti.arm64: "cpu", ti.cuda: "cuda", ti.vulkan: "vulkan"}.get(got, str(got))
     if arch not in ("auto", name):
-        raise UserError(f"--arch {arch}: Taichi found no {arch} device on this machine (it would run on {name}); "
-                        f"use --arch auto or --arch cpu")
-    pinned = (name == "cpu" and pin_workers
-              and affinity.pin_workers(affinity.thread_ids() - existing, threads))
+        raise UserError(
+            f"--arch {arch}: Taichi found no {arch} device on this machine (it would run on {name}); "
+            f"use --arch auto or --arch cpu"
+        )
+    pinned = name == "cpu" and pin_workers and affinity.pin_workers(affinity.thread_ids() - existing, threads)
     device = f"{os.cpu_count()} CPU threads" if name == "cpu" else name
     if pinned:
         device += ", workers pinned one per core"
@@ -115,9 +115,14 @@ def _ti_init(arch: str, threads: int, offline_cache: bool, debug: bool,
     return BackendInfo(arch=name, threads=threads, device=device, pinned=pinned)
 
 
-def init(arch: str = "auto", threads: int | None = None, offline_cache: bool = True,
-         debug: bool = False, torch_threads: int | None = 1,
-         pin_workers: bool = True) -> BackendInfo:
+def init(
+    arch: str = "auto",
+    threads: int | None = None,
+    offline_cache: bool = True,
+    debug: bool = False,
+    torch_threads: int | None = 1,
+    pin_workers: bool = True,
+) -> BackendInfo:
     """Initialise Taichi on `arch` (one of ARCHES) once per process; later calls return the same.
 
     auto = CUDA when Taichi finds an NVIDIA GPU, else the CPU; Vulkan only when asked for.

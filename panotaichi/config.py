@@ -297,8 +297,9 @@ def _coerce(value: Any, like: Any, where: str) -> Any:
 RETIRED = {"panoptic.weight_color", "panoptic.weight_depth", "record.enabled"}
 
 
-def apply_overrides(cfg: Config, overrides: dict[str, dict[str, Any]], source: str = "override",
-                    from_file: bool = False) -> Config:
+def apply_overrides(
+    cfg: Config, overrides: dict[str, dict[str, Any]], source: str = "override", from_file: bool = False
+) -> Config:
     """Return cfg with {section: {field: value}} applied; unknown names and values out of range
     (`validate`) are ConfigErrors. from_file: RETIRED options are skipped."""
     sections = {f.name: f for f in fields(cfg)}
@@ -334,9 +335,20 @@ def parse_set(items: list[str]) -> dict[str, dict[str, str]]:
 
 
 # Counts that must be at least 1 (every other integer field must be at least 0).
-AT_LEAST_ONE = {"reader.stride", "mapping.keyframe_every", "mapping.window", "panoptic.num_regions",
-                "panoptic.hidden", "stl.frames", "pipeline.queue_size", "eval.eval_every", "eval.id_gap",
-                "tracking.coarse_factor", "segment.image_size", "record.renders_every"}
+AT_LEAST_ONE = {
+    "reader.stride",
+    "mapping.keyframe_every",
+    "mapping.window",
+    "panoptic.num_regions",
+    "panoptic.hidden",
+    "stl.frames",
+    "pipeline.queue_size",
+    "eval.eval_every",
+    "eval.id_gap",
+    "tracking.coarse_factor",
+    "segment.image_size",
+    "record.renders_every",
+}
 FRACTIONS = {"segment.confidence", "segment.iou", "panoptic.confidence_threshold", "map.init_opacity"}
 POSITIVE_FRACTIONS = {"panoptic.sample_tiles"}
 
@@ -359,8 +371,12 @@ def validate(cfg: Config) -> Config:
     return cfg
 
 
-def load_config(path: str | Path | None = None, preset: str | None = None,
-                overrides: dict[str, dict[str, Any]] | None = None, budget: str = "paper") -> Config:
+def load_config(
+    path: str | Path | None = None,
+    preset: str | None = None,
+    overrides: dict[str, dict[str, Any]] | None = None,
+    budget: str = "paper",
+) -> Config:
     """Defaults <- preset <- budget ("paper": none, "cpu") <- TOML file <- overrides."""
     cfg = Config()
     if preset:

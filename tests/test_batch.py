@@ -43,26 +43,50 @@ def test_run_state(tmp_path):
 
 
 def test_error_line():
-    log = ("Traceback (most recent call last):\n  ...\nInjectedFailure: pipeline.fail_at=tracking:5\n"
-           "panotaichi stream: error: stage tracking failed at frame 5: InjectedFailure: pipeline.fail_at=tracking:5\n"
-           "  what was done so far is in /x/r\n")
+    log = (
+        "Traceback (most recent call last):\n  ...\nInjectedFailure: pipeline.fail_at=tracking:5\n"
+        "panotaichi stream: error: stage tracking failed at frame 5: InjectedFailure: pipeline.fail_at=tracking:5\n"
+        "  what was done so far is in /x/r\n"
+    )
     assert error_line(log, 1) == "stage tracking failed at frame 5: InjectedFailure: pipeline.fail_at=tracking:5"
-    assert error_line("Fatal Python error: Segmentation fault\n", -11) == \
-        "killed by SIGSEGV: Fatal Python error: Segmentation fault"
+    assert (
+        error_line("Fatal Python error: Segmentation fault\n", -11)
+        == "killed by SIGSEGV: Fatal Python error: Segmentation fault"
+    )
     assert error_line("", 3) == "exit code 3"
 
 
 def _metrics(fps, ate, pq):
-    return {"status": "complete", "frames": 10, "fps": fps,
-            "eval": {"ate_rmse_cm": ate, "psnr": 30.0, "ssim": 0.9, "depth_l1_cm": 1.0, "pq": pq, "sq": 80.0,
-                     "rq": 90.0, "miou": 70.0, "pq_scene": 60.0}}
+    return {
+        "status": "complete",
+        "frames": 10,
+        "fps": fps,
+        "eval": {
+            "ate_rmse_cm": ate,
+            "psnr": 30.0,
+            "ssim": 0.9,
+            "depth_l1_cm": 1.0,
+            "pq": pq,
+            "sq": 80.0,
+            "rq": 90.0,
+            "miou": 70.0,
+            "pq_scene": 60.0,
+        },
+    }
 
 
 def test_summary_files(tmp_path):
-    rows = [summary.row("a", "complete", _metrics(0.5, 1.0, 80.0), this_batch="new", wall_s=12.34),
-            summary.row("b", "failed", {"status": "failed", "frames": 3, "fps": 1.0}, this_batch="new",
-                        error="stage tracking failed at frame 3"),
-            summary.row("c", "complete", _metrics(0.25, 3.0, None), this_batch="skipped")]
+    rows = [
+        summary.row("a", "complete", _metrics(0.5, 1.0, 80.0), this_batch="new", wall_s=12.34),
+        summary.row(
+            "b",
+            "failed",
+            {"status": "failed", "frames": 3, "fps": 1.0},
+            this_batch="new",
+            error="stage tracking failed at frame 3",
+        ),
+        summary.row("c", "complete", _metrics(0.25, 3.0, None), this_batch="skipped"),
+    ]
     summary.write_csv(tmp_path / "summary.csv", rows)
     with open(tmp_path / "summary.csv") as f:
         got = list(csv.DictReader(f))

@@ -31,12 +31,23 @@ def _rows(out):
 def test_batch_two_complete_one_failed_then_rerun_skips_them(tmp_path, capsys):
     root = tmp_path / "scenes"
     # fail_at=tracking:2 fails the one scene long enough to reach frame 2
-    scenes = [tiny_scene(root / "a", frames=2, size="40x30", seed=1),
-              tiny_scene(root / "b", frames=2, size="40x30", seed=2),
-              tiny_scene(root / "c", frames=3, size="40x30", seed=3)]
+    scenes = [
+        tiny_scene(root / "a", frames=2, size="40x30", seed=1),
+        tiny_scene(root / "b", frames=2, size="40x30", seed=2),
+        tiny_scene(root / "c", frames=3, size="40x30", seed=3),
+    ]
     out = tmp_path / "batch"
-    argv = ["batch", *map(str, scenes), "--out", str(out), "--cpus-per-run", "1", *FAST,
-            "--set", "pipeline.fail_at=tracking:2"]
+    argv = [
+        "batch",
+        *map(str, scenes),
+        "--out",
+        str(out),
+        "--cpus-per-run",
+        "1",
+        *FAST,
+        "--set",
+        "pipeline.fail_at=tracking:2",
+    ]
     assert main(argv) == 1
     cap = capsys.readouterr()
     rows = _rows(out)
@@ -83,8 +94,15 @@ def test_stopped_batch_writes_checkpoints_then_resumes(tmp_path, sig, said):
     out = tmp_path / "batch"
     argv = [sys.executable, "-m", "panotaichi", "batch", *map(str, scenes), "--out", str(out), *FAST]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-                            start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    proc = subprocess.Popen(
+        argv,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+        start_new_session=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     deadline = time.time() + 300
     while time.time() < deadline and proc.poll() is None:
         trajs = [out / f"s{i}" / "trajectory.txt" for i in (1, 2)]
@@ -107,5 +125,6 @@ def test_stopped_batch_writes_checkpoints_then_resumes(tmp_path, sig, said):
 
     assert main(["batch", *map(str, scenes), "--out", str(out), *FAST]) == 0
     rows = _rows(out)
-    assert [(rows[f"s{i}"]["status"], rows[f"s{i}"]["this_batch"], rows[f"s{i}"]["frames"]) for i in (1, 2)] == \
-        [("complete", "resume", "30")] * 2
+    assert [(rows[f"s{i}"]["status"], rows[f"s{i}"]["this_batch"], rows[f"s{i}"]["frames"]) for i in (1, 2)] == [
+        ("complete", "resume", "30")
+    ] * 2

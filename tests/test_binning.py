@@ -29,8 +29,9 @@ def bin_scene(tensors, K, width, height, tile, gpu):
     opa = torch.stack([tensors[3], tensors[6]]).contiguous()
     val = torch.stack([tensors[1], tensors[4]]).contiguous()
     k4 = [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]
-    _, rect, tile_start, pairs = backend.launch(project_and_bin, cfg, means.contiguous(), rad, opa,
-                                                val, k4, width, height)
+    _, rect, tile_start, pairs = backend.launch(
+        project_and_bin, cfg, means.contiguous(), rad, opa, val, k4, width, height
+    )
     tiles_x, n_tiles = -(-width // tile), -(-width // tile) * -(-height // tile)
     return rect, tile_start, pairs, tiles_x, n_tiles
 
@@ -40,7 +41,7 @@ def assert_binned(tensors, K, width, height, tile, gpu):
     rect, tile_start, pairs, tiles_x, n_tiles = bin_scene(tensors, K, width, height, tile, gpu)
     want = reference_lists(rect, tensors[0][:, 2], tiles_x, n_tiles)
     assert tile_start.shape == (n_tiles + 1,) and int(tile_start[-1]) == pairs.shape[0]
-    got = [pairs[tile_start[t]:tile_start[t + 1]].tolist() for t in range(n_tiles)]
+    got = [pairs[tile_start[t] : tile_start[t + 1]].tolist() for t in range(n_tiles)]
     assert got == want
     return want
 

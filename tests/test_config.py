@@ -11,18 +11,21 @@ def test_defaults_and_presets_are_valid():
         load_config(preset=preset)
 
 
-@pytest.mark.parametrize("over, said", [
-    ({"tracking": {"iterations": -5}}, "tracking.iterations = -5: must be at least 0"),
-    ({"eval": {"eval_every": 0}}, "eval.eval_every = 0: must be at least 1"),
-    ({"mapping": {"window": 0}}, "mapping.window = 0: must be at least 1"),
-    ({"segment": {"confidence": 1.5}}, "segment.confidence = 1.5: must lie in [0, 1]"),
-])
+@pytest.mark.parametrize(
+    "over, said",
+    [
+        ({"tracking": {"iterations": -5}}, "tracking.iterations = -5: must be at least 0"),
+        ({"eval": {"eval_every": 0}}, "eval.eval_every = 0: must be at least 1"),
+        ({"mapping": {"window": 0}}, "mapping.window = 0: must be at least 1"),
+        ({"segment": {"confidence": 1.5}}, "segment.confidence = 1.5: must lie in [0, 1]"),
+    ],
+)
 def test_out_of_range_values(over, said, tmp_path):
     with pytest.raises(ConfigError) as e:
         load_config(overrides=over)
     assert str(e.value) == said
-    (sec, vals), = over.items()
-    (key, value), = vals.items()
+    ((sec, vals),) = over.items()
+    ((key, value),) = vals.items()
     toml = tmp_path / "c.toml"
     toml.write_text(f"[{sec}]\n{key} = {value}\n")
     with pytest.raises(ConfigError, match=said.split(":")[0].replace(".", r"\.")):
@@ -47,8 +50,7 @@ def test_unknown_preset_is_refused():
 def test_retired_options_are_skipped_in_files_only(tmp_path):
     # a run folder's config.toml written before these options went away still loads (resume)
     toml = tmp_path / "config.toml"
-    toml.write_text("[panoptic]\nweight_color = 1.0\nweight_depth = 1.0\niterations = 7\n"
-                    "[record]\nenabled = true\n")
+    toml.write_text("[panoptic]\nweight_color = 1.0\nweight_depth = 1.0\niterations = 7\n[record]\nenabled = true\n")
     assert load_config(toml).panoptic.iterations == 7
     with pytest.raises(ConfigError, match="unknown option panoptic.weight_color"):
         load_config(overrides={"panoptic": {"weight_color": 1.0}})

@@ -8,8 +8,15 @@ import pytest
 from panotaichi import backend
 from panotaichi.config import Config, apply_overrides, load_config, parse_set, save_config
 from panotaichi.errors import ConfigError, InputError
-from panotaichi.geometry import (invert_pose, is_valid_pose, make_pose, quat_to_rotmat,
-                                 read_tum_trajectory, rotmat_to_quat, write_tum_trajectory)
+from panotaichi.geometry import (
+    invert_pose,
+    is_valid_pose,
+    make_pose,
+    quat_to_rotmat,
+    read_tum_trajectory,
+    rotmat_to_quat,
+    write_tum_trajectory,
+)
 from panotaichi.types import Intrinsics
 
 
@@ -21,8 +28,15 @@ def test_config_overrides_and_roundtrip(tmp_path):
     assert load_config(preset="tum").tracking.iterations == 200
 
 
-@pytest.mark.parametrize("item,msg", [("nosuch.x=1", "unknown section"), ("tracking.nope=1", "unknown option"),
-                                      ("tracking.iterations=abc", "expected int"), ("tracking", "section.field")])
+@pytest.mark.parametrize(
+    "item,msg",
+    [
+        ("nosuch.x=1", "unknown section"),
+        ("tracking.nope=1", "unknown option"),
+        ("tracking.iterations=abc", "expected int"),
+        ("tracking", "section.field"),
+    ],
+)
 def test_config_errors(item, msg):
     with pytest.raises(ConfigError, match=msg):
         apply_overrides(Config(), parse_set([item]))
@@ -61,7 +75,9 @@ def test_intrinsics_resize_keeps_pixel_centre_convention():
 def test_backend_launch_from_other_thread_runs_on_owner():
     seen = []
     out = []
-    t = threading.Thread(target=lambda: out.append(backend.launch(lambda: seen.append(threading.current_thread().name) or 5)))
+    t = threading.Thread(
+        target=lambda: out.append(backend.launch(lambda: seen.append(threading.current_thread().name) or 5))
+    )
     t.start()
     t.join()
     assert out == [5] and seen == ["taichi-owner"]

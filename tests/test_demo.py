@@ -9,9 +9,25 @@ from panotaichi.cli import main
 
 def test_demo_makes_caches_and_scores(tmp_path, capsys):
     scene = tmp_path / "demo-scene"
-    common = ["--scene", str(scene), "--frames", "4", "--size", "40x30", "--arch", "cpu", "--no-progress",
-              "--set", "tracking.iterations=3", "--set", "mapping.iterations=3", "--set", "panoptic.iterations=2",
-              "--set", "panoptic.warmup_iterations=2"]
+    common = [
+        "--scene",
+        str(scene),
+        "--frames",
+        "4",
+        "--size",
+        "40x30",
+        "--arch",
+        "cpu",
+        "--no-progress",
+        "--set",
+        "tracking.iterations=3",
+        "--set",
+        "mapping.iterations=3",
+        "--set",
+        "panoptic.iterations=2",
+        "--set",
+        "panoptic.warmup_iterations=2",
+    ]
     assert main(["demo", "--out", str(tmp_path / "run1"), *common]) == 0
     out = capsys.readouterr()
     assert "making 4 frames" in out.err

@@ -42,8 +42,11 @@ def scene_dir(tmp_path_factory):
     with panoptic_gt (scene-wide ids) and panoptic_pred (per-frame ids, one merged pair)."""
     root = tmp_path_factory.mktemp("scene")
     (root / "results").mkdir()
-    (root / "cam_params.json").write_text(json.dumps(
-        {"camera": {"w": W, "h": H, "fx": FX, "fy": FX, "cx": (W - 1) / 2, "cy": (H - 1) / 2, "scale": 6553.5}}))
+    (root / "cam_params.json").write_text(
+        json.dumps(
+            {"camera": {"w": W, "h": H, "fx": FX, "fy": FX, "cx": (W - 1) / 2, "cy": (H - 1) / 2, "scale": 6553.5}}
+        )
+    )
     gt = PanopticWriter(root / "panoptic_gt", CATS)
     pred = PanopticWriter(root / "panoptic_pred", CATS)
     rng = np.random.default_rng(0)
@@ -52,8 +55,14 @@ def scene_dir(tmp_path_factory):
         T = make_pose(np.eye(3), [0.05 * k, 0.0, 0.0])
         lines.append(" ".join(f"{v:.9f}" for v in T.ravel()))
         world_x = np.tile((np.arange(W) - (W - 1) / 2) / FX * 2.0 + 0.05 * k, (H, 1))
-        color = np.stack([128 + 100 * np.sin(world_x * 9), 128 + 100 * np.cos(world_x * 5),
-                          np.tile(np.linspace(20, 230, H)[:, None], (1, W))], -1).astype(np.uint8)
+        color = np.stack(
+            [
+                128 + 100 * np.sin(world_x * 9),
+                128 + 100 * np.cos(world_x * 5),
+                np.tile(np.linspace(20, 230, H)[:, None], (1, W)),
+            ],
+            -1,
+        ).astype(np.uint8)
         name = f"frame{k:06d}"
         cv2.imwrite(str(root / "results" / f"{name}.jpg"), color[..., ::-1])
         cv2.imwrite(str(root / "results" / f"depth{k:06d}.png"), np.full((H, W), 2 * 6553.5, np.uint16))

@@ -34,10 +34,13 @@ def test_info_table(tmp_path, capsys):
     assert "poses         yes" in out and "pseudo-labels no" in out and "categories    none" in out
 
 
-@pytest.mark.parametrize("make_bad,expect", [
-    (lambda p: p.mkdir(), "no known scene layout; looked for"),
-    (lambda p: None, "scene not found"),
-])
+@pytest.mark.parametrize(
+    "make_bad,expect",
+    [
+        (lambda p: p.mkdir(), "no known scene layout; looked for"),
+        (lambda p: None, "scene not found"),
+    ],
+)
 def test_info_user_errors_are_one_line(tmp_path, capsys, make_bad, expect):
     bad = tmp_path / "bad"
     make_bad(bad)
@@ -57,7 +60,9 @@ def test_info_on_a_bad_frame(tmp_path, capsys):
     root = write_replica(tmp_path / "rep", make_frames(3))
     (root / "results" / "depth000000.png").write_bytes(b"junk")
     assert main(["info", str(root)]) == 2
-    assert capsys.readouterr().err == f"panotaichi info: error: {root / 'results' / 'depth000000.png'}: " \
-                                      "depth image does not decode\n"
+    assert (
+        capsys.readouterr().err == f"panotaichi info: error: {root / 'results' / 'depth000000.png'}: "
+        "depth image does not decode\n"
+    )
     assert main(["info", str(root), "--skip-bad-frames", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["depth_range_m"] is not None

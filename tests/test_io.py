@@ -17,13 +17,29 @@ from panotaichi.errors import InputError
 from panotaichi.io import detect_layout, open_scene
 from panotaichi.io.prefetch import Prefetcher
 from panotaichi.types import Intrinsics
-from tests.helpers.scene_files import (H, K, W, make_frames, reprojection_error,
-                                        write_7scenes, write_labels, write_replica, write_scannet, write_tum)
+from tests.helpers.scene_files import (
+    H,
+    K,
+    W,
+    make_frames,
+    reprojection_error,
+    write_7scenes,
+    write_labels,
+    write_replica,
+    write_scannet,
+    write_tum,
+)
 
 
-@pytest.mark.parametrize("layout,writer,lossless", [
-    ("replica", write_replica, False), ("7scenes", write_7scenes, True),
-    ("tum", write_tum, True), ("scannet", write_scannet, False)])
+@pytest.mark.parametrize(
+    "layout,writer,lossless",
+    [
+        ("replica", write_replica, False),
+        ("7scenes", write_7scenes, True),
+        ("tum", write_tum, True),
+        ("scannet", write_scannet, False),
+    ],
+)
 def test_layout_roundtrip(tmp_path, layout, writer, lossless):
     frames = make_frames(6)
     root = writer(tmp_path / f"rgbd_{layout}", frames)
@@ -58,7 +74,9 @@ def test_frame_ids_timestamps_and_names(tmp_path):
 
 
 def test_tum_intrinsics_from_freiburg_name(tmp_path):
-    root = write_tum(tmp_path / "rgbd_dataset_freiburg3_office", make_frames(2, Intrinsics(535.4, 539.2, 320.1, 247.6, W, H)))
+    root = write_tum(
+        tmp_path / "rgbd_dataset_freiburg3_office", make_frames(2, Intrinsics(535.4, 539.2, 320.1, 247.6, W, H))
+    )
     (root / "intrinsics.txt").unlink()
     K3 = open_scene(root).intrinsics
     assert (K3.fx, K3.fy, K3.cx, K3.cy) == (535.4, 539.2, 320.1, 247.6)

@@ -38,8 +38,13 @@ def test_folder_matching_no_layout(tmp_path):
         open_scene(tmp_path / "stuff")
     msg = str(e.value)
     assert msg.startswith(f"{tmp_path / 'stuff'}: no known scene layout; looked for")
-    for sign in ("results/frame%06d.jpg", "rgb.txt and depth.txt", "frame-%06d.color.jpg", "color/ and depth/",
-                 ".mcap"):
+    for sign in (
+        "results/frame%06d.jpg",
+        "rgb.txt and depth.txt",
+        "frame-%06d.color.jpg",
+        "color/ and depth/",
+        ".mcap",
+    ):
         assert sign in msg
     with pytest.raises(InputError, match="scene not found"):
         open_scene(tmp_path / "nowhere")
@@ -82,7 +87,7 @@ def test_colour_of_wrong_size(seven):
 def _set_traj_value(replica, line: int, value: str, at: int = 3) -> None:
     lines = (replica / "traj.txt").read_text().splitlines()
     tokens = lines[line].split()
-    lines[line] = " ".join(tokens[:at] + [value] + tokens[at + 1:])
+    lines[line] = " ".join(tokens[:at] + [value] + tokens[at + 1 :])
     (replica / "traj.txt").write_text("\n".join(lines) + "\n")
 
 
@@ -158,11 +163,14 @@ def test_bad_cam_params(replica):
         open_scene(replica)
 
 
-@pytest.mark.parametrize("change, match", [
-    ({"fx": 0.0}, r"positive focal lengths \(fx=0,"),
-    ({"fy": -500.0}, r"positive focal lengths \(fx=\S+, fy=-500"),
-    ({"scale": 0}, "depth scale must be a positive number"),
-])
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        ({"fx": 0.0}, r"positive focal lengths \(fx=0,"),
+        ({"fy": -500.0}, r"positive focal lengths \(fx=\S+, fy=-500"),
+        ({"scale": 0}, "depth scale must be a positive number"),
+    ],
+)
 def test_cam_params_that_cannot_project(replica, change, match):
     path = replica / "cam_params.json"
     cam = json.loads(path.read_text())
@@ -179,8 +187,9 @@ def test_seven_scenes_intrinsics_with_zero_focal_length(seven):
         open_scene(seven)
 
 
-@pytest.mark.parametrize("opts, match", [({"size": "1x1"}, "at least 8 pixels a side"),
-                                         ({"scale": 0.01}, "gives 0x0 frames")])
+@pytest.mark.parametrize(
+    "opts, match", [({"size": "1x1"}, "at least 8 pixels a side"), ({"scale": 0.01}, "gives 0x0 frames")]
+)
 def test_frames_too_small(replica, opts, match):
     from panotaichi.config import ReaderConfig
     from panotaichi.errors import ConfigError
@@ -193,8 +202,10 @@ def test_blank_depth_frame_is_a_bad_frame(replica):
     """An all-zero depth image (a sensor dropout) would be tracked on colour alone, silently off."""
     path = replica / "results" / "depth000002.png"
     cv2.imwrite(str(path), np.zeros((24, 32), np.uint16))
-    assert _frame_error(replica) == f"{path}: the depth of frame000002 is valid at 0.0% of its pixels " \
-                                    "(a blank frame); --skip-bad-frames passes over such frames"
+    assert (
+        _frame_error(replica) == f"{path}: the depth of frame000002 is valid at 0.0% of its pixels "
+        "(a blank frame); --skip-bad-frames passes over such frames"
+    )
     from panotaichi.config import ReaderConfig
 
     scene = open_scene(replica, ReaderConfig(skip_bad_frames=True))

@@ -33,8 +33,9 @@ def _stamp(i: int) -> int:
 
 def write_foxglove(path, frames, compressed=False):
     with open(path, "wb") as f, ProtobufWriter(f) as w:
-        calib = CameraCalibration(width=K.width, height=K.height, distortion_model="plumb_bob",
-                                  K=list(K.K.ravel()), P=[0.0] * 12)
+        calib = CameraCalibration(
+            width=K.width, height=K.height, distortion_model="plumb_bob", K=list(K.K.ravel()), P=[0.0] * 12
+        )
         calib.timestamp.FromNanoseconds(_stamp(0))
         w.write_message("/camera/calibration", calib, log_time=_stamp(0), publish_time=_stamp(0))
         for i, (color, depth, T) in enumerate(frames):
@@ -43,8 +44,7 @@ def write_foxglove(path, frames, compressed=False):
                 ok, png = cv2.imencode(".png", color[..., ::-1])
                 img = CompressedImage(format="png", data=png.tobytes())
             else:
-                img = RawImage(width=K.width, height=K.height, encoding="rgb8", step=3 * K.width,
-                               data=color.tobytes())
+                img = RawImage(width=K.width, height=K.height, encoding="rgb8", step=3 * K.width, data=color.tobytes())
             img.timestamp.FromNanoseconds(ns)
             w.write_message("/camera/color", img, log_time=ns, publish_time=ns)
             mm = np.round(depth * 1000).astype("<u2")
@@ -71,8 +71,12 @@ def test_foxglove_mcap_roundtrip(tmp_path, compressed):
     assert detect_layout(path) == "mcap" and detect_layout(tmp_path) == "mcap"
     scene = open_scene(path, ReaderConfig())
     assert scene.layout == "mcap" and len(scene) == 5 and scene.has_poses and scene.intrinsics == K
-    assert scene.details == {"colour topic": "/camera/color", "depth topic": "/camera/depth",
-                             "camera topic": "/camera/calibration", "pose topic": "/camera/pose"}
+    assert scene.details == {
+        "colour topic": "/camera/color",
+        "depth topic": "/camera/depth",
+        "camera topic": "/camera/calibration",
+        "pose topic": "/camera/pose",
+    }
     got = list(scene)
     for i, (f, (c, d, T)) in enumerate(zip(got, frames)):
         assert np.array_equal(f.color, c)
@@ -177,11 +181,15 @@ def write_ros2(path, frames, depth_kind="32FC1", corrupt_frame=None):
         w = McapWriter(f)
         w.start(profile="ros2")
         ch = {}
-        depth_schema = "sensor_msgs/msg/CompressedImage" if depth_kind.startswith("compressed") else "sensor_msgs/msg/Image"
-        for topic, schema in [("/cam/color/compressed", "sensor_msgs/msg/CompressedImage"),
-                              ("/cam/depth", depth_schema),
-                              ("/cam/camera_info", "sensor_msgs/msg/CameraInfo"),
-                              ("/gt/pose", "geometry_msgs/msg/PoseStamped")]:
+        depth_schema = (
+            "sensor_msgs/msg/CompressedImage" if depth_kind.startswith("compressed") else "sensor_msgs/msg/Image"
+        )
+        for topic, schema in [
+            ("/cam/color/compressed", "sensor_msgs/msg/CompressedImage"),
+            ("/cam/depth", depth_schema),
+            ("/cam/camera_info", "sensor_msgs/msg/CameraInfo"),
+            ("/gt/pose", "geometry_msgs/msg/PoseStamped"),
+        ]:
             sid = w.register_schema(name=schema, encoding="ros2msg", data=b"# definition not needed to decode")
             ch[topic] = w.register_channel(topic=topic, message_encoding="cdr", schema_id=sid)
 
@@ -214,8 +222,9 @@ def write_ros2(path, frames, depth_kind="32FC1", corrupt_frame=None):
     return path
 
 
-@pytest.mark.parametrize("depth_kind,depth_tol", [("32FC1", 1e-6), ("16UC1", 6e-4), ("compressedDepth", 6e-4),
-                                                   ("compressedDepth32", 2e-4)])
+@pytest.mark.parametrize(
+    "depth_kind,depth_tol", [("32FC1", 1e-6), ("16UC1", 6e-4), ("compressedDepth", 6e-4), ("compressedDepth32", 2e-4)]
+)
 def test_ros2_mcap_roundtrip(tmp_path, depth_kind, depth_tol):
     frames = make_frames(4)
     scene = open_scene(write_ros2(tmp_path / "ros.mcap", frames, depth_kind))
@@ -262,8 +271,11 @@ def test_mcap_without_depth_or_not_mcap(tmp_path):
     with open(path, "wb") as f, ProtobufWriter(f) as w:
         img = RawImage(width=2, height=2, encoding="rgb8", step=6, data=bytes(12))
         w.write_message("/camera/color", img, log_time=1, publish_time=1)
-    with pytest.raises(InputError, match=r"color_only.mcap: needs a colour and a depth image topic.*"
-                                         r"/camera/color \(foxglove.RawImage\)"):
+    with pytest.raises(
+        InputError,
+        match=r"color_only.mcap: needs a colour and a depth image topic.*"
+        r"/camera/color \(foxglove.RawImage\)",
+    ):
         open_scene(path)
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"this is not an mcap file at all")

@@ -115,9 +115,27 @@ def test_tum_fr1_xyz_short_run(tmp_path, frames):
 
     root = require_shared("tum-fr1-xyz-0037")
     run_dir = tmp_path / "r"
-    assert main(["stream", str(root), "--out", str(run_dir), "--max-frames", str(frames), "--size", "160x120",
-                 "--no-panoptic", "--no-progress",
-                 "--arch", "cpu", "--config", str(ROOT / "configs" / "cpu-fast-real.toml")]) == 0
+    assert (
+        main(
+            [
+                "stream",
+                str(root),
+                "--out",
+                str(run_dir),
+                "--max-frames",
+                str(frames),
+                "--size",
+                "160x120",
+                "--no-panoptic",
+                "--no-progress",
+                "--arch",
+                "cpu",
+                "--config",
+                str(ROOT / "configs" / "cpu-fast-real.toml"),
+            ]
+        )
+        == 0
+    )
     stamps, poses = read_tum_trajectory(run_dir / "trajectory.txt")
     scene = open_scene(root, ReaderConfig())
     assert np.allclose(stamps, [e.timestamp for e in scene.entries[:frames]])

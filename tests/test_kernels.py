@@ -9,8 +9,14 @@ from panotaichi import backend
 from panotaichi.kernels import render, render_dense
 from panotaichi.kernels.autograd import _forward_job
 from panotaichi.kernels.config import NOT_STOPPED, KernelConfig
-from tests.helpers.kernel_scenes import (FIELDS, PATHS, assert_forward_matches, assert_stopping_fires, make_scene,
-                                         opaque_wall_scene)
+from tests.helpers.kernel_scenes import (
+    FIELDS,
+    PATHS,
+    assert_forward_matches,
+    assert_stopping_fires,
+    make_scene,
+    opaque_wall_scene,
+)
 
 
 @pytest.mark.parametrize("pixel_threads", PATHS)
@@ -35,8 +41,7 @@ def test_over_a_thousand_gaussians_in_one_tile(pixel_threads):
 def test_behind_camera_and_near_plane(pixel_threads):
     tensors, K = make_scene(300, seed=3, z=(-1.0, 0.5))
     means = tensors[0]
-    means[:10, 2] = torch.tensor([0.0099, 0.0100, 0.0101, 0.0105, 0.011, 0.0, -0.01, 0.02, 0.05,
-                                  0.012])
+    means[:10, 2] = torch.tensor([0.0099, 0.0100, 0.0101, 0.0105, 0.011, 0.0, -0.01, 0.02, 0.05, 0.012])
     means[:10, :2] = 0.001  # near the optical axis, so the near ones are huge on screen
     out, _ = assert_forward_matches(tensors, K, 33, 25, pixel_threads)
     assert float(out.alpha.max()) > 0.5
@@ -85,9 +90,17 @@ def test_opaque_wall(pixel_threads):
     cfg = KernelConfig(gpu=pixel_threads)
     means, rgb, radius, opacity, sem, sem_radius, sem_opacity = tensors
     k4 = [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]
-    state, _ = backend.launch(_forward_job, cfg, means, torch.stack([radius, sem_radius]),
-                              torch.stack([opacity, sem_opacity]), torch.stack([rgb, sem]), k4,
-                              36, 26)
+    state, _ = backend.launch(
+        _forward_job,
+        cfg,
+        means,
+        torch.stack([radius, sem_radius]),
+        torch.stack([opacity, sem_opacity]),
+        torch.stack([rgb, sem]),
+        k4,
+        36,
+        26,
+    )
     assert bool((state[..., 6] < NOT_STOPPED).all())  # every pixel of both layers stopped
 
 
@@ -110,10 +123,8 @@ def test_other_tile_sizes(tile):
 def test_layers_equal_both(pixel_threads):
     tensors, K = make_scene(300, seed=9)
     both = render(*tensors, K, 30, 20, pixel_threads=pixel_threads)
-    col = render(*tensors[:4], None, None, None, K, 30, 20, layers="color",
-                 pixel_threads=pixel_threads)
-    sem = render(tensors[0], None, None, None, *tensors[4:], K, 30, 20, layers="semantic",
-                 pixel_threads=pixel_threads)
+    col = render(*tensors[:4], None, None, None, K, 30, 20, layers="color", pixel_threads=pixel_threads)
+    sem = render(tensors[0], None, None, None, *tensors[4:], K, 30, 20, layers="semantic", pixel_threads=pixel_threads)
     assert col.semantic is None and col.semantic_alpha is None
     assert sem.color is None and sem.depth is None and sem.alpha is None
     for name in FIELDS[:3]:

@@ -6,7 +6,13 @@ import torch
 from panotaichi.kernels import render, render_dense
 from panotaichi.kernels.config import KernelConfig
 from panotaichi.kernels.rasterize import band_rows
-from tests.helpers.kernel_scenes import PATHS, assert_forward_matches, assert_stopping_fires, make_scene, opaque_wall_scene
+from tests.helpers.kernel_scenes import (
+    PATHS,
+    assert_forward_matches,
+    assert_stopping_fires,
+    make_scene,
+    opaque_wall_scene,
+)
 
 NAMES = ("means_cam", "rgb", "radius", "opacity", "sem", "sem_radius", "sem_opacity", "K")
 
@@ -58,8 +64,7 @@ def test_grads_match_twin_with_most_pixels_without_gradient(pixel_threads, spars
 
 @pytest.mark.parametrize("pixel_threads", PATHS)
 def test_grads_match_twin_early_termination(pixel_threads, monkeypatch):
-    tensors, K = make_scene(150, seed=12, radius=(0.2, 0.6), opacity=(0.6, 1.0), spread=0.4,
-                            dtype=torch.float64)
+    tensors, K = make_scene(150, seed=12, radius=(0.2, 0.6), opacity=(0.6, 1.0), spread=0.4, dtype=torch.float64)
     assert_stopping_fires(tensors, K, 29, 23, monkeypatch)
     assert_grads_match(tensors, K, 29, 23, pixel_threads)
 
@@ -88,8 +93,7 @@ def test_grads_without_gaussians(pixel_threads):
 @pytest.mark.parametrize("pixel_threads", PATHS)
 def test_gradcheck_float64(pixel_threads):
     # Opacities below 0.99/1.0 keep alpha off its clamp; radii large enough to span pixels.
-    tensors, K = make_scene(10, seed=14, dtype=torch.float64, radius=(0.1, 0.3),
-                            opacity=(0.3, 0.9), spread=0.3)
+    tensors, K = make_scene(10, seed=14, dtype=torch.float64, radius=(0.1, 0.3), opacity=(0.3, 0.9), spread=0.3)
     K = torch.tensor([[12.0, 0.0, 4.2], [0.0, 11.0, 3.1], [0.0, 0.0, 1.0]], dtype=torch.float64)
     leaves = [t.clone().requires_grad_(True) for t in tensors + [K]]
 
@@ -101,8 +105,7 @@ def test_gradcheck_float64(pixel_threads):
 
 @pytest.mark.parametrize("pixel_threads", PATHS)
 def test_gradcheck_float64_early_termination(pixel_threads, monkeypatch):
-    tensors, K = make_scene(8, seed=15, dtype=torch.float64, radius=(0.4, 0.7),
-                            opacity=(0.9, 0.97), spread=0.2)
+    tensors, K = make_scene(8, seed=15, dtype=torch.float64, radius=(0.4, 0.7), opacity=(0.9, 0.97), spread=0.2)
     K = torch.tensor([[12.0, 0.0, 4.2], [0.0, 11.0, 3.1], [0.0, 0.0, 1.0]], dtype=torch.float64)
     assert_stopping_fires(tensors, K, 9, 7, monkeypatch)
     leaves = [t.clone().requires_grad_(True) for t in tensors]
@@ -122,8 +125,7 @@ def test_layer_grads_equal_both(pixel_threads, layers):
     out = render(*only, K, 30, 20, layers=layers, pixel_threads=pixel_threads)
     # The same random weights as `grads`, for the fields this layer renders.
     g = torch.Generator().manual_seed(0)
-    ws = [torch.randn(o.shape, generator=g, dtype=torch.float64) for o in
-          render(*tensors, K, 30, 20)]
+    ws = [torch.randn(o.shape, generator=g, dtype=torch.float64) for o in render(*tensors, K, 30, 20)]
     loss = sum((w * o).sum() for w, o in zip(ws, out) if o is not None)
     loss.backward()
     idx = [1, 2, 3] if layers == "color" else [4, 5, 6]
@@ -144,8 +146,9 @@ def test_means_only_gradient_path(pixel_threads, layers):
         means = tensors[0].clone().requires_grad_(True)
         out = fn(means, *tensors[1:], K, 30, 20, layers=layers, **kw)
         g = torch.Generator().manual_seed(0)
-        loss = sum((torch.randn(o.shape, generator=g, dtype=torch.float64).to(o.dtype) * o).sum()
-                   for o in out if o is not None)
+        loss = sum(
+            (torch.randn(o.shape, generator=g, dtype=torch.float64).to(o.dtype) * o).sum() for o in out if o is not None
+        )
         loss.backward()
         return means.grad
 
@@ -181,8 +184,14 @@ def test_tile_subset_equals_the_full_render_on_its_tiles(pixel_threads):
         leaves = [t.clone().requires_grad_(True) for t in tensors + [K]]
         out = render(*leaves[:7], leaves[7], width, height, tile=tile, pixel_threads=pixel_threads, **kw)
         g = torch.Generator().manual_seed(5)
-        loss = sum((torch.randn(o.shape, generator=g, dtype=torch.float64)
-                    * inside.reshape(height, width, *[1] * (o.dim() - 2)) * o).sum() for o in out)
+        loss = sum(
+            (
+                torch.randn(o.shape, generator=g, dtype=torch.float64)
+                * inside.reshape(height, width, *[1] * (o.dim() - 2))
+                * o
+            ).sum()
+            for o in out
+        )
         loss.backward()
         return out, [t.grad for t in leaves]
 
@@ -190,7 +199,9 @@ def test_tile_subset_equals_the_full_render_on_its_tiles(pixel_threads):
     for name, a, b in zip(("color", "depth", "alpha", "semantic", "semantic_alpha"), part, full):
         assert torch.equal(a[inside], b[inside].detach()), name
         assert float(a[~inside].detach().abs().max()) == 0.0, name
-        assert float(b[~inside].detach().abs().max()) > 0.0, f"{name}: the dropped tiles are not empty in the full render"
+        assert float(b[~inside].detach().abs().max()) > 0.0, (
+            f"{name}: the dropped tiles are not empty in the full render"
+        )
     for name, a, b in zip(NAMES, g_part, g_full):
         assert float(b.norm()) > 0, name
         assert torch.allclose(a, b, rtol=1e-10, atol=1e-12), name

@@ -24,7 +24,7 @@ def test_growth_doubles_capacity_and_keeps_values():
     means, colors, radius, opacity = _random_gaussians(50)
     caps = []
     for i in range(0, 50, 5):
-        gmap.add(means[i:i + 5], colors[i:i + 5], radius[i:i + 5], opacity[i:i + 5])
+        gmap.add(means[i : i + 5], colors[i : i + 5], radius[i : i + 5], opacity[i : i + 5])
         caps.append(gmap.capacity)
     assert gmap.n == 50
     assert caps == sorted(caps) and set(caps) <= {8, 16, 32, 64}  # doubled, never one-per-frame
@@ -88,7 +88,7 @@ def test_ply_roundtrip_renders_identically(tmp_path):
     header = path.read_bytes().split(b"end_header\n")[0].decode()
     for name in ("x", "f_dc_0", "opacity", "scale_0", "rot_0", "sem_0", "sem_scale", "sem_opacity"):
         assert f"property float {name}\n" in header
-    table = np.frombuffer(path.read_bytes()[len(header) + len("end_header\n"):], dtype="<f4").reshape(40, -1)
+    table = np.frombuffer(path.read_bytes()[len(header) + len("end_header\n") :], dtype="<f4").reshape(40, -1)
     assert np.allclose(table[:, 3], (colors[:, 0].numpy() - 0.5) / SH_C0, atol=1e-5)
     assert np.allclose(table[:, 7], np.log(radius.numpy()), atol=1e-5)
 

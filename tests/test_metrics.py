@@ -7,7 +7,13 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from panotaichi.eval.image import depth_l1, psnr, ssim
-from panotaichi.eval.panoptic import ConfusionAccumulator, IdConsistencyAccumulator, PanopticAccumulator, ScenePanopticAccumulator, id_agreement
+from panotaichi.eval.panoptic import (
+    ConfusionAccumulator,
+    IdConsistencyAccumulator,
+    PanopticAccumulator,
+    ScenePanopticAccumulator,
+    id_agreement,
+)
 from panotaichi.eval.trajectory import associate, ate_rmse, trajectory_errors, umeyama
 from panotaichi.geometry import make_pose, read_tum_trajectory, write_tum_trajectory
 from panotaichi.types import Category, PanopticLabels, Segment
@@ -120,7 +126,7 @@ def ssim_direct(x, y):
     vals = []
     for i in range(x.shape[0] - 10):
         for j in range(x.shape[1] - 10):
-            a, b = x[i:i + 11, j:j + 11], y[i:i + 11, j:j + 11]
+            a, b = x[i : i + 11, j : j + 11], y[i : i + 11, j : j + 11]
             ma, mb = (w * a).sum(), (w * b).sum()
             va, vb = (w * (a - ma) ** 2).sum(), (w * (b - mb) ** 2).sum()
             cov = (w * (a - ma) * (b - mb)).sum()
@@ -166,14 +172,22 @@ def test_miou_one_confusion_over_frames_void_and_absent_classes():
 def test_pq_hand_computed_two_frames():
     acc = PanopticAccumulator(CATS)
     # frame A: chair IoU 3/4 -> TP; wall 6/7 -> TP
-    acc.update(labels([[1, 1, 1, 1, 2, 2, 2, 2, 2, 2]], {1: 1, 2: 2}),
-               labels([[5, 5, 5, 6, 6, 6, 6, 6, 6, 6]], {5: 1, 6: 2}))
+    acc.update(
+        labels([[1, 1, 1, 1, 2, 2, 2, 2, 2, 2]], {1: 1, 2: 2}), labels([[5, 5, 5, 6, 6, 6, 6, 6, 6, 6]], {5: 1, 6: 2})
+    )
     # frame B: chair IoU exactly 0.5 -> no match: FN + FP; wall 6/8 -> TP
-    acc.update(labels([[1, 1, 1, 1, 2, 2, 2, 2, 2, 2]], {1: 1, 2: 2}),
-               labels([[7, 7, 8, 8, 8, 8, 8, 8, 8, 8]], {7: 1, 8: 2}))
+    acc.update(
+        labels([[1, 1, 1, 1, 2, 2, 2, 2, 2, 2]], {1: 1, 2: 2}), labels([[7, 7, 8, 8, 8, 8, 8, 8, 8, 8]], {7: 1, 8: 2})
+    )
     r = acc.result()
-    assert r["per_class"][1] == {"pq": pytest.approx(37.5), "sq": pytest.approx(75.0),
-                                 "rq": pytest.approx(50.0), "tp": 1, "fp": 1, "fn": 1}
+    assert r["per_class"][1] == {
+        "pq": pytest.approx(37.5),
+        "sq": pytest.approx(75.0),
+        "rq": pytest.approx(50.0),
+        "tp": 1,
+        "fp": 1,
+        "fn": 1,
+    }
     wall_sq = 100 * (6 / 7 + 0.75) / 2
     assert r["per_class"][2]["pq"] == pytest.approx(wall_sq)
     assert r["pq"] == pytest.approx((37.5 + wall_sq) / 2)
@@ -186,13 +200,21 @@ def test_pq_void_pixels_leave_the_union():
     acc = PanopticAccumulator(CATS)
     # gt void on cols 0-1; pred chair covers cols 0-4: inter 3, union 5+4-3-2 = 4 -> IoU 0.75.
     # Without the void rule the union would be 6 and IoU 0.5 (no match).
-    acc.update(labels([[0, 0, 1, 1, 1, 1, 2, 2, 2, 2]], {1: 1, 2: 2}),
-               labels([[9, 9, 9, 9, 9, 10, 10, 10, 10, 10]], {9: 1, 10: 2}))
+    acc.update(
+        labels([[0, 0, 1, 1, 1, 1, 2, 2, 2, 2]], {1: 1, 2: 2}),
+        labels([[9, 9, 9, 9, 9, 10, 10, 10, 10, 10]], {9: 1, 10: 2}),
+    )
     # a prediction lying wholly on void is neither TP nor FP
     acc.update(labels([[0, 0, 0, 2, 2]], {2: 2}), labels([[4, 4, 4, 2, 2]], {4: 3, 2: 2}))
     r = acc.result()
-    assert r["per_class"][1] == {"pq": pytest.approx(75.0), "sq": pytest.approx(75.0),
-                                 "rq": pytest.approx(100.0), "tp": 1, "fp": 0, "fn": 0}
+    assert r["per_class"][1] == {
+        "pq": pytest.approx(75.0),
+        "sq": pytest.approx(75.0),
+        "rq": pytest.approx(100.0),
+        "tp": 1,
+        "fp": 0,
+        "fn": 0,
+    }
     assert 3 not in r["per_class"]
     assert r["per_class"][2]["tp"] == 2
 
@@ -201,8 +223,10 @@ def test_pq_crowd_regions():
     acc = PanopticAccumulator(CATS)
     # gt crowd chair (id 3) on cols 0-4, chair id 1 on cols 5-9. Pred: chair 11 on cols 0-3
     # (inside the crowd: ignored), chair 12 on cols 5-9 (TP). The crowd itself is never a FN.
-    acc.update(labels([[3, 3, 3, 3, 3, 1, 1, 1, 1, 1]], {3: (1, True), 1: 1}),
-               labels([[11, 11, 11, 11, 0, 12, 12, 12, 12, 12]], {11: 1, 12: 1}))
+    acc.update(
+        labels([[3, 3, 3, 3, 3, 1, 1, 1, 1, 1]], {3: (1, True), 1: 1}),
+        labels([[11, 11, 11, 11, 0, 12, 12, 12, 12, 12]], {11: 1, 12: 1}),
+    )
     c = acc.result()["per_class"][1]
     assert (c["tp"], c["fp"], c["fn"]) == (1, 0, 0)
 
@@ -272,8 +296,10 @@ def test_pq_agrees_with_panopticapi_transcription_on_random_frames():
         pred_ids = np.where(flip, rng.integers(20, 28, gt.ids.shape), pred_ids)
         a, b = rng.choice(np.arange(1, 7), 2, replace=False)
         pred_ids[gt.ids == a] = b + 20  # under-segmentation: segment a merged into b
-        psegs = {i: (gt.segments[i - 20].category_id if i - 20 in gt.segments else int(rng.choice([1, 2, 3])))
-                 for i in range(20, 28)}
+        psegs = {
+            i: (gt.segments[i - 20].category_id if i - 20 in gt.segments else int(rng.choice([1, 2, 3])))
+            for i in range(20, 28)
+        }
         frames.append((gt, labels(pred_ids, psegs)))
     acc = PanopticAccumulator(CATS)
     for gt, pred in frames:
@@ -284,8 +310,11 @@ def test_pq_agrees_with_panopticapi_transcription_on_random_frames():
 
 
 def test_scene_pq_needs_ids_consistent_across_frames():
-    per_frame, scene, scene_same = (PanopticAccumulator(CATS), ScenePanopticAccumulator(CATS),
-                                    ScenePanopticAccumulator(CATS))
+    per_frame, scene, scene_same = (
+        PanopticAccumulator(CATS),
+        ScenePanopticAccumulator(CATS),
+        ScenePanopticAccumulator(CATS),
+    )
     base = np.kron(np.arange(12).reshape(3, 4), np.ones((8, 8), int))  # 12 segments, 24x32
     gt_segs = {i: (1 if i < 6 else 3) for i in range(1, 12)}  # chairs and tables
     gt_segs[12] = 2

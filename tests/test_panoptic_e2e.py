@@ -30,8 +30,10 @@ def _run(scene_dir, cfg):
             res = core.map(f, core.track(f).pose)
             stats = lifter.lift(res.window)
             assert stats.iterations > 0 and np.isfinite(stats.loss)
-        accs = {k: (PanopticAccumulator(scene.categories), ScenePanopticAccumulator(scene.categories))
-                for k in ("map", "pseudo")}
+        accs = {
+            k: (PanopticAccumulator(scene.categories), ScenePanopticAccumulator(scene.categories))
+            for k in ("map", "pseudo")
+        }
         for f in frames:
             ids, segments = lifter.render_panoptic(core.poses[f.index])
             assert ids.shape == (48, 64) and ids.dtype == np.int32
@@ -45,10 +47,14 @@ def _run(scene_dir, cfg):
 
 @pytest.mark.parametrize("sample_tiles", [1.0, 0.5])
 def test_map_beats_pseudo_labels(tiny_scene, sample_tiles):
-    cfg = apply_overrides(Config(), {
-        "tracking": {"use_gt_poses": True}, "mapping": {"iterations": 15},
-        "panoptic": {"warmup_iterations": 60, "iterations": 20, "num_regions": 32, "sample_tiles": sample_tiles},
-    })
+    cfg = apply_overrides(
+        Config(),
+        {
+            "tracking": {"use_gt_poses": True},
+            "mapping": {"iterations": 15},
+            "panoptic": {"warmup_iterations": 60, "iterations": 20, "num_regions": 32, "sample_tiles": sample_tiles},
+        },
+    )
     scores, lifter, state = _run(tiny_scene, cfg)
     (map_pq, map_scene_pq), (pseudo_pq, pseudo_scene_pq) = scores["map"], scores["pseudo"]
     assert map_pq > pseudo_pq

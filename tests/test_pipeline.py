@@ -47,10 +47,22 @@ def _expected(scene_dir) -> list[np.ndarray]:
 
 def test_threaded_and_sequential_same_results_threads_overlap(scene, tmp_path):
     made_t, made_s = [], []
-    m_t = run(scene, config(pipeline__shed_lifting=False), tmp_path / "t", core_factory=factories(0.02, made_t)[0],
-              lifter_factory=factories(0.02, made_t)[1], progress=False)
-    m_s = run(scene, config(pipeline__sequential=True), tmp_path / "s", core_factory=factories(0.02, made_s)[0],
-              lifter_factory=factories(0.02, made_s)[1], progress=False)
+    m_t = run(
+        scene,
+        config(pipeline__shed_lifting=False),
+        tmp_path / "t",
+        core_factory=factories(0.02, made_t)[0],
+        lifter_factory=factories(0.02, made_t)[1],
+        progress=False,
+    )
+    m_s = run(
+        scene,
+        config(pipeline__sequential=True),
+        tmp_path / "s",
+        core_factory=factories(0.02, made_s)[0],
+        lifter_factory=factories(0.02, made_s)[1],
+        progress=False,
+    )
     assert m_t["status"] == m_s["status"] == "complete" and m_t["frames"] == m_s["frames"] == N
     t_t, p_t = read_tum_trajectory(tmp_path / "t" / "trajectory.txt")
     t_s, p_s = read_tum_trajectory(tmp_path / "s" / "trajectory.txt")
@@ -77,8 +89,14 @@ def test_threaded_and_sequential_same_results_threads_overlap(scene, tmp_path):
 def test_no_overlap_option_tracks_after_mapping(scene, tmp_path):
     made = []
     core_f, lift_f = factories(0.02, made)
-    run(scene, config(pipeline__overlap=False), tmp_path / "r", core_factory=core_f, lifter_factory=lift_f,
-        progress=False)
+    run(
+        scene,
+        config(pipeline__overlap=False),
+        tmp_path / "r",
+        core_factory=core_f,
+        lifter_factory=lift_f,
+        progress=False,
+    )
     calls = {(w, i): (a, b) for w, i, a, b in made[0].calls}
     assert all(calls["track", i + 1][0] >= calls["map", i][1] for i in range(N - 1))
 
@@ -115,10 +133,17 @@ def test_stage_failure_mid_run_then_resume(scene, tmp_path, sequential):
         run(scene, config(), tmp_path / "r", core_factory=core_f, lifter_factory=lift_f, progress=False)
     made = []
     core_f, lift_f = factories(0.0, made)
-    m = run(scene, config(pipeline__sequential=sequential), tmp_path / "r", resume=True, core_factory=core_f,
-            lifter_factory=lift_f, progress=False)
+    m = run(
+        scene,
+        config(pipeline__sequential=sequential),
+        tmp_path / "r",
+        resume=True,
+        core_factory=core_f,
+        lifter_factory=lift_f,
+        progress=False,
+    )
     assert m["status"] == "complete" and m["frames"] == N and m["frames_this_session"] == N - k
-    assert made[0].tracked[-(N - k):] == list(range(k, N))  # continued after the last frame done
+    assert made[0].tracked[-(N - k) :] == list(range(k, N))  # continued after the last frame done
     stamps, poses = read_tum_trajectory(tmp_path / "r" / "trajectory.txt")
     assert np.array_equal(stamps, np.arange(N)) and np.allclose(poses, _expected(scene), atol=1e-8)
     # The earlier part of the recording was merged back: one .rrd with every frame.
@@ -154,13 +179,26 @@ def test_recording_has_every_frame_and_the_trajectory(scene, tmp_path):
     rrd = RrdContents(tmp_path / "r" / "recording.rrd")
     assert rrd.blueprints == 1
     frames = set(range(N))
-    for sub, comp in [("input/rgb", "EncodedImage:blob"), ("input/depth", "DepthImage:buffer"),
-                      ("render/rgb", "EncodedImage:blob"), ("render/depth", "DepthImage:buffer"),
-                      ("render/semantic", "SegmentationImage:buffer"), ("render/instance", "SegmentationImage:buffer"),
-                      ("input/semantic", "SegmentationImage:buffer"), ("input/instance", "SegmentationImage:buffer")]:
+    for sub, comp in [
+        ("input/rgb", "EncodedImage:blob"),
+        ("input/depth", "DepthImage:buffer"),
+        ("render/rgb", "EncodedImage:blob"),
+        ("render/depth", "DepthImage:buffer"),
+        ("render/semantic", "SegmentationImage:buffer"),
+        ("render/instance", "SegmentationImage:buffer"),
+        ("input/semantic", "SegmentationImage:buffer"),
+        ("input/instance", "SegmentationImage:buffer"),
+    ]:
         assert rrd.frames(f"{IMG}/{sub}", comp) == frames, sub
-    for name in ("tracking/loss", "tracking/iterations", "quality/psnr", "quality/depth_l1_cm", "map/gaussians",
-                 "time/tracking_ms", "time/mapping_ms"):
+    for name in (
+        "tracking/loss",
+        "tracking/iterations",
+        "quality/psnr",
+        "quality/depth_l1_cm",
+        "map/gaussians",
+        "time/tracking_ms",
+        "time/mapping_ms",
+    ):
         assert rrd.frames(f"metrics/{name}", "Scalars:scalars") == frames, name
     assert rrd.frames("world/map", "Points3D:positions") == {0, 3, 6}
     assert rrd.rows[f"{IMG}/render/semantic"]["AnnotationContext:context"]  # class names and colours
@@ -271,8 +309,14 @@ def test_slow_lifting_is_shed_in_a_threaded_run(scene, tmp_path):
             return made[-1], None
 
         out = tmp_path / f"seq{sequential}"
-        m = run(scene, config(pipeline__sequential=sequential), out, core_factory=factories()[0],
-                lifter_factory=lift_f, progress=False)
+        m = run(
+            scene,
+            config(pipeline__sequential=sequential),
+            out,
+            core_factory=factories()[0],
+            lifter_factory=lift_f,
+            progress=False,
+        )
         lifted = made[0].lifted
         assert m["status"] == "complete" and m["frames"] == N and lifted[-1] == N - 1
         rrd = RrdContents(out / "recording.rrd")
@@ -291,8 +335,14 @@ def test_skipped_frame_is_an_event_and_a_gap(scene, tmp_path):
     shutil.copytree(scene, bad)
     (bad / "results" / "frame000003.jpg").write_bytes(b"not a jpeg")
     core_f, lift_f = factories()
-    m = run(bad, config(reader__skip_bad_frames=True), tmp_path / "r", core_factory=core_f, lifter_factory=lift_f,
-            progress=False)
+    m = run(
+        bad,
+        config(reader__skip_bad_frames=True),
+        tmp_path / "r",
+        core_factory=core_f,
+        lifter_factory=lift_f,
+        progress=False,
+    )
     assert m["status"] == "complete" and m["frames"] == N - 1
     stamps, _ = read_tum_trajectory(tmp_path / "r" / "trajectory.txt")
     assert 3 not in stamps.tolist() and len(stamps) == N - 1
@@ -327,8 +377,14 @@ def _with_bad_frame(scene, tmp_path, index: int):
 
 def test_bad_first_frame_is_skipped_and_the_count_kept(scene, tmp_path):
     core_f, lift_f = factories()
-    m = run(_with_bad_frame(scene, tmp_path, 0), config(reader__skip_bad_frames=True), tmp_path / "r",
-            core_factory=core_f, lifter_factory=lift_f, progress=False)
+    m = run(
+        _with_bad_frame(scene, tmp_path, 0),
+        config(reader__skip_bad_frames=True),
+        tmp_path / "r",
+        core_factory=core_f,
+        lifter_factory=lift_f,
+        progress=False,
+    )
     assert m["status"] == "complete" and m["frames"] == N - 1 and m["skipped_frames"] == 1
     stamps, _ = read_tum_trajectory(tmp_path / "r" / "trajectory.txt")
     assert len(stamps) == N - 1 and 0 not in stamps.tolist()
@@ -338,9 +394,14 @@ def test_bad_first_frame_is_skipped_and_the_count_kept(scene, tmp_path):
 def test_bad_frame_without_skipping_keeps_the_frames_before_it(scene, tmp_path, sequential):
     core_f, lift_f = factories(0.1)  # slow stages: the reader meets the bad frame with frames in flight
     with pytest.raises(StageError, match="reader"):
-        run(_with_bad_frame(scene, tmp_path, 3), config(pipeline__sequential=sequential, pipeline__checkpoint_every=0),
+        run(
+            _with_bad_frame(scene, tmp_path, 3),
+            config(pipeline__sequential=sequential, pipeline__checkpoint_every=0),
             tmp_path / "r",
-            core_factory=core_f, lifter_factory=lift_f, progress=False)
+            core_factory=core_f,
+            lifter_factory=lift_f,
+            progress=False,
+        )
     stamps, _ = read_tum_trajectory(tmp_path / "r" / "trajectory.txt")
     assert len(stamps) == 3
     m = json.loads((tmp_path / "r" / "metrics.json").read_text())
@@ -349,12 +410,20 @@ def test_bad_frame_without_skipping_keeps_the_frames_before_it(scene, tmp_path, 
 
 def test_renders_recorded_every_kth_frame_inputs_every_frame(scene, tmp_path):
     core_f, lift_f = factories()
-    run(scene, config(record__renders_every=3), tmp_path / "r", core_factory=core_f, lifter_factory=lift_f,
-        progress=False)
+    run(
+        scene,
+        config(record__renders_every=3),
+        tmp_path / "r",
+        core_factory=core_f,
+        lifter_factory=lift_f,
+        progress=False,
+    )
     rrd = RrdContents(tmp_path / "r" / "recording.rrd")
     assert rrd.frames(f"{IMG}/render/rgb", "EncodedImage:blob") == {0, 3, 6}
     assert rrd.frames(f"{IMG}/render/semantic", "SegmentationImage:buffer") == {0, 3, 6}
-    assert rrd.frames(f"{IMG}/input/rgb", "EncodedImage:blob") == set(range(N)) and sorted(rrd.poses()) == list(range(N))
+    assert rrd.frames(f"{IMG}/input/rgb", "EncodedImage:blob") == set(range(N)) and sorted(rrd.poses()) == list(
+        range(N)
+    )
 
 
 def test_a_recording_sink_that_never_finishes_does_not_hang_the_run(scene, tmp_path, monkeypatch):

@@ -61,7 +61,7 @@ def test_depth_in_color_camera_matches_a_tilted_plane():
         cu, cv_ = np.meshgrid(np.arange(size[0], dtype=np.float64), np.arange(size[1], dtype=np.float64))
         ox, oy, oz = CAM.offset
         t = (Z + oz - a * ox) / (1 - a * (cu - cam.cx) / cam.fx)  # colour-frame depth along each ray
-        inner = np.s_[size[1] // 10:-size[1] // 10, size[0] // 10:-size[0] // 10]
+        inner = np.s_[size[1] // 10 : -size[1] // 10, size[0] // 10 : -size[0] // 10]
         assert (got[inner] > 0).all() and np.abs(got[inner] - t[inner]).max() < 0.01
         assert got.max() < 2 * Z  # no stand-in value leaks out of the hole filling
 
@@ -85,5 +85,6 @@ def test_register_ids_moves_labels_as_register_color_moves_colour():
     assert np.array_equal(stored.ids_to_frame(ids, depth, K), got)
     small = K.resized(W // 2, H // 2)
     assert stored.ids_to_frame(ids, resize_nearest(depth, W // 2, H // 2), small).shape == (H // 2, W // 2)
-    assert np.array_equal(StoredColor(None, (W, H)).ids_to_frame(ids, depth[::2, ::2], small),
-                          resize_nearest(ids, W // 2, H // 2))
+    assert np.array_equal(
+        StoredColor(None, (W, H)).ids_to_frame(ids, depth[::2, ::2], small), resize_nearest(ids, W // 2, H // 2)
+    )

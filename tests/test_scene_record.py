@@ -5,9 +5,18 @@ import pytest
 from panotaichi.errors import UserError
 from panotaichi.io.scene_record import check_resume, mismatch, write_record
 
-RECORD = {"layout": "7scenes", "frames": 400, "first": "frame-000000", "last": "frame-000399",
-          "names_sha1": "ab", "first_depth_sha1": "cd", "camera": [585.0, 585.0, 320.0, 240.0],
-          "size": [640, 480], "path": "/data/kitchen", "categories": ["person", "chair"]}
+RECORD = {
+    "layout": "7scenes",
+    "frames": 400,
+    "first": "frame-000000",
+    "last": "frame-000399",
+    "names_sha1": "ab",
+    "first_depth_sha1": "cd",
+    "camera": [585.0, 585.0, 320.0, 240.0],
+    "size": [640, 480],
+    "path": "/data/kitchen",
+    "categories": ["person", "chair"],
+}
 
 
 def test_a_copy_elsewhere_matches_and_content_changes_do_not(tmp_path):

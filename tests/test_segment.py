@@ -108,8 +108,11 @@ def test_check_labels_refuses_what_does_not_fit():
 def test_user_segmenter_by_module_attribute(user_module):
     seg = make_segmenter(SegmentConfig(segmenter=f"{user_module}:Halves"))
     assert seg.name == "halves" and set(seg.categories) == {1, 2}
-    for attr, match in (("broken", "broken\\(\\) failed \\(RuntimeError: no weights here\\)"),
-                        ("not_a_segmenter", "not a segmenter"), ("missing", "has no attribute 'missing'")):
+    for attr, match in (
+        ("broken", "broken\\(\\) failed \\(RuntimeError: no weights here\\)"),
+        ("not_a_segmenter", "not a segmenter"),
+        ("missing", "has no attribute 'missing'"),
+    ):
         with pytest.raises(UserError, match=match):
             make_segmenter(SegmentConfig(segmenter=f"{user_module}:{attr}"))
     with pytest.raises(UserError, match="cannot import no_such_module_xyz"):
@@ -122,8 +125,9 @@ def test_builtin_without_the_extra_names_the_install_command(monkeypatch):
     from panotaichi.segment import yolo
 
     real = importlib.util.find_spec
-    monkeypatch.setattr(yolo.importlib.util, "find_spec",
-                        lambda name, *a: None if name == yolo.PACKAGE else real(name, *a))
+    monkeypatch.setattr(
+        yolo.importlib.util, "find_spec", lambda name, *a: None if name == yolo.PACKAGE else real(name, *a)
+    )
     with pytest.raises(UserError, match=r"pip install 'panotaichi\[labels\]'"):
         make_segmenter(SegmentConfig(segmenter="yolov5s-seg"))
 
@@ -131,8 +135,9 @@ def test_builtin_without_the_extra_names_the_install_command(monkeypatch):
 def test_label_writes_reads_back_continues_and_refuses(unlabelled, tmp_path, user_module, capsys):
     scene = tmp_path / "scene"
     shutil.copytree(unlabelled, scene)
-    assert main(["label", str(scene), "--segmenter", f"{user_module}:Halves", "--max-frames", "4",
-                 "--no-progress"]) == 0
+    assert (
+        main(["label", str(scene), "--segmenter", f"{user_module}:Halves", "--max-frames", "4", "--no-progress"]) == 0
+    )
     folder = PanopticFolder(scene / "panoptic_pred")
     assert folder.names() == [f"frame{i:06d}" for i in range(4)]
     lab = folder.load("frame000002")
@@ -153,17 +158,20 @@ def test_label_writes_reads_back_continues_and_refuses(unlabelled, tmp_path, use
     capsys.readouterr()
     assert main(["label", str(scene), "--segmenter", f"{user_module}:WrongShape", "--no-progress"]) == 2
     assert "holds labels made by segmenter" in capsys.readouterr().err
-    assert main(["label", str(scene), "--segmenter", f"{user_module}:WrongShape", "--no-progress",
-                 "--force"]) == 2
+    assert main(["label", str(scene), "--segmenter", f"{user_module}:WrongShape", "--no-progress", "--force"]) == 2
     err = capsys.readouterr().err
     assert "returned ids of shape (3, 3)" in err and "Traceback" not in err and len(err.strip().splitlines()) == 2
 
 
 def test_label_bad_inputs_are_one_line(unlabelled, tmp_path, user_module, capsys):
-    for args, match in ((["--segmenter", "sam"], "unknown segmenter 'sam'"),
-                        (["--segmenter", f"{user_module}:UnknownCategory", "--out", str(tmp_path / "o")],
-                         "category ids \\[42\\] outside its label set"),
-                        (["--segmenter", "nomodule_q:X"], "cannot import nomodule_q")):
+    for args, match in (
+        (["--segmenter", "sam"], "unknown segmenter 'sam'"),
+        (
+            ["--segmenter", f"{user_module}:UnknownCategory", "--out", str(tmp_path / "o")],
+            "category ids \\[42\\] outside its label set",
+        ),
+        (["--segmenter", "nomodule_q:X"], "cannot import nomodule_q"),
+    ):
         assert main(["label", str(unlabelled), "--no-progress", *args]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) <= 2 and err[-1].startswith("panotaichi label: error:") and match.split("\\")[0] in err[-1]
@@ -171,8 +179,24 @@ def test_label_bad_inputs_are_one_line(unlabelled, tmp_path, user_module, capsys
 
 def test_stream_segments_a_scene_without_labels(unlabelled, tmp_path, user_module, capsys):
     run_dir = tmp_path / "run"
-    assert main(["stream", str(unlabelled), "--out", str(run_dir), "--segment", f"{user_module}:Halves",
-                 "--set", "panoptic.warmup_iterations=4", "--set", "panoptic.iterations=2", *FAST]) == 0
+    assert (
+        main(
+            [
+                "stream",
+                str(unlabelled),
+                "--out",
+                str(run_dir),
+                "--segment",
+                f"{user_module}:Halves",
+                "--set",
+                "panoptic.warmup_iterations=4",
+                "--set",
+                "panoptic.iterations=2",
+                *FAST,
+            ]
+        )
+        == 0
+    )
     metrics = json.loads((run_dir / "metrics.json").read_text())
     assert metrics["panoptic"] is True and metrics["frames"] == 6
     assert metrics["seconds_per_frame"]["segmentation"] > 0
@@ -205,8 +229,11 @@ def test_labeler_keeps_things_over_stuff(monkeypatch, user_module):
     H, W = 6, 8
     floor = np.zeros((H, W), bool)
     floor[2:] = True  # overlaps the segmenter's top half on rows 2-2
-    monkeypatch.setattr(stuff, "geometric_stuff", lambda depth, K, *a, **k: {
-        "wall": np.zeros((H, W), bool), "floor": floor, "ceiling": np.zeros((H, W), bool)})
+    monkeypatch.setattr(
+        stuff,
+        "geometric_stuff",
+        lambda depth, K, *a, **k: {"wall": np.zeros((H, W), bool), "floor": floor, "ceiling": np.zeros((H, W), bool)},
+    )
     labeler = FrameLabeler(make_segmenter(SegmentConfig(segmenter=f"{user_module}:Halves")), stuff=True)
     names = {c.name: c for c in labeler.categories.values()}
     assert names["floor"].id == 4 and not names["floor"].isthing and names["box"].id == 1

@@ -47,8 +47,16 @@ def _fast(**sections):
 def _tiny_frame(depth, intr, index=0, pose=None):
     h, w = depth.shape
     color = (np.arange(h * w * 3).reshape(h, w, 3) % 251).astype(np.uint8)
-    return Frame(index=index, frame_id=index, timestamp=float(index), name=f"frame{index:06d}", color=color,
-                 depth=depth.astype(np.float32), intrinsics=intr, pose_gt=pose)
+    return Frame(
+        index=index,
+        frame_id=index,
+        timestamp=float(index),
+        name=f"frame{index:06d}",
+        color=color,
+        depth=depth.astype(np.float32),
+        intrinsics=intr,
+        pose_gt=pose,
+    )
 
 
 def test_initialisation_follows_the_paper_rule():
@@ -74,8 +82,14 @@ def test_initialisation_follows_the_paper_rule():
     assert np.allclose(g.colors.numpy(), frame.color[valid] / 255.0, atol=1e-6) and torch.equal(g.sem, g.colors)
     assert torch.allclose(g.opacity, torch.full_like(g.opacity, 0.5)) and torch.equal(g.sem_opacity, g.opacity)
     # subsampled: every 2nd pixel in each axis, each Gaussian covering 2 pixels
-    means, colors, radius = gaussians_from_pixels(view_of(frame, pose, "cpu").color, torch.from_numpy(depth),
-                                                  torch.ones(6, 8, dtype=torch.bool), pose, intr, step=2)
+    means, colors, radius = gaussians_from_pixels(
+        view_of(frame, pose, "cpu").color,
+        torch.from_numpy(depth),
+        torch.ones(6, 8, dtype=torch.bool),
+        pose,
+        intr,
+        step=2,
+    )
     assert means.shape[0] == 12 and torch.allclose(radius, torch.full((12,), 2 * 2.0 / f))
 
 
@@ -126,7 +140,9 @@ def test_densification_adds_only_where_the_mask_says(frames):
     hole[30:60, 40:90] = True
 
     def pixels(means):  # (M,3) world -> (M,) row, (M,) col of the nearest pixel in the view
-        cam = (means - torch.tensor(view.c2w[:3, 3], dtype=torch.float32)) @ torch.tensor(view.c2w[:3, :3], dtype=torch.float32)
+        cam = (means - torch.tensor(view.c2w[:3, 3], dtype=torch.float32)) @ torch.tensor(
+            view.c2w[:3, :3], dtype=torch.float32
+        )
         u = torch.round(cam[:, 0] / cam[:, 2] * intr.fx + intr.cx).long().clamp(0, intr.width - 1)
         v = torch.round(cam[:, 1] / cam[:, 2] * intr.fy + intr.cy).long().clamp(0, intr.height - 1)
         return v, u
@@ -188,10 +204,18 @@ def test_tracking_recovers_a_perturbed_pose(frames):
     # the tracking loss compares it), so the loss is 0 exactly there
     out = core.render(truth, layers="color")
     seen = out.alpha > 0.99
-    obs = View(fs[0], out.color / out.alpha[..., None],
-               torch.where(seen, out.depth / out.alpha, torch.zeros_like(out.depth)), truth)
-    pose, loss, iterations = track_frame(core._snapshot, obs, start, intr, TrackingConfig(iterations=100, coarse_iterations=40))
-    assert np.linalg.norm(start[:3, 3] - truth[:3, 3]) > 0.02 and rotation_angle_deg(start[:3, :3].T @ truth[:3, :3]) > 0.7
+    obs = View(
+        fs[0],
+        out.color / out.alpha[..., None],
+        torch.where(seen, out.depth / out.alpha, torch.zeros_like(out.depth)),
+        truth,
+    )
+    pose, loss, iterations = track_frame(
+        core._snapshot, obs, start, intr, TrackingConfig(iterations=100, coarse_iterations=40)
+    )
+    assert (
+        np.linalg.norm(start[:3, 3] - truth[:3, 3]) > 0.02 and rotation_angle_deg(start[:3, :3].T @ truth[:3, :3]) > 0.7
+    )
     assert np.linalg.norm(pose[:3, 3] - truth[:3, 3]) < 0.002
     assert rotation_angle_deg(pose[:3, :3].T @ truth[:3, :3]) < 0.1
 
@@ -315,10 +339,10 @@ def test_masked_l1_against_a_plain_loop():
     pred, target = torch.rand(5, 7, 3, generator=g), torch.rand(5, 7, 3, generator=g)
     mask = torch.rand(5, 7, generator=g) > 0.4
     pred[~mask] = float("inf")
-    want = [float((pred[r, c] - target[r, c]).abs().sum()) for r in range(5) for c in range(7)
-            if mask[r, c]]
+    want = [float((pred[r, c] - target[r, c]).abs().sum()) for r in range(5) for c in range(7) if mask[r, c]]
     assert float(masked_l1(pred, target, mask, reduce="sum")) == pytest.approx(sum(want))
     assert float(masked_l1(pred, target, mask)) == pytest.approx(sum(want) / len(want))
     assert float(masked_l1(pred[..., 0], target[..., 0], mask)) == pytest.approx(
-        float((pred[..., 0] - target[..., 0]).abs()[mask].mean()))
+        float((pred[..., 0] - target[..., 0]).abs()[mask].mean())
+    )
     assert float(masked_l1(pred, target, torch.zeros_like(mask))) == 0.0

@@ -22,8 +22,9 @@ def _check_table(table: KeyTable, keys: np.ndarray, slots: np.ndarray) -> None:
 def test_hash_matches_numpy_unique_with_collisions():
     rng = np.random.default_rng(0)
     # few distinct keys, many repeats, plus keys that share a home slot modulo small tables
-    keys = np.concatenate([rng.integers(0, 3000, 40_000), rng.integers(-(1 << 40), 1 << 40, 500),
-                           np.full(50, EMPTY)]).astype(np.int64)
+    keys = np.concatenate(
+        [rng.integers(0, 3000, 40_000), rng.integers(-(1 << 40), 1 << 40, 500), np.full(50, EMPTY)]
+    ).astype(np.int64)
     rng.shuffle(keys)
     table = KeyTable(64)  # far too small: must grow
     slots = table.insert(torch.from_numpy(keys)).numpy()
@@ -38,8 +39,9 @@ def test_keys_differing_only_in_high_bits_do_not_cluster():
     """A wall of voxels that differ in x (the high bits of a voxel key) at 50% load: with a hash
     that ignored high key bits they shared homes and insertion ran out of probes."""
     vx, vy = np.meshgrid(np.arange(400), np.arange(80), indexing="ij")
-    keys = torch.from_numpy(((vx.astype(np.int64) + (1 << 20)) << 42) | ((vy.astype(np.int64) + (1 << 20)) << 21)
-                            | (1 << 20)).reshape(-1)
+    keys = torch.from_numpy(
+        ((vx.astype(np.int64) + (1 << 20)) << 42) | ((vy.astype(np.int64) + (1 << 20)) << 21) | (1 << 20)
+    ).reshape(-1)
     table = KeyTable(len(keys))
     slots = table.insert(keys)
     assert table.capacity <= 4 * len(keys) and (slots >= 0).all()
@@ -71,9 +73,13 @@ def test_majority_vote_matches_numpy(by_view):
     labels = rng.integers(-1, 6, m)
     views = rng.integers(0, 4, m)
     weights = np.array([1, 1, 1, 3], np.int32)
-    label, share = majority_vote(torch.from_numpy(slots), torch.from_numpy(labels), 300,
-                                 torch.from_numpy(views) if by_view else None,
-                                 torch.from_numpy(weights) if by_view else None)
+    label, share = majority_vote(
+        torch.from_numpy(slots),
+        torch.from_numpy(labels),
+        300,
+        torch.from_numpy(views) if by_view else None,
+        torch.from_numpy(weights) if by_view else None,
+    )
     ok = (slots >= 0) & (labels >= 0)
     pixels = np.zeros((300, 6), np.int64)
     np.add.at(pixels, (slots[ok], labels[ok]), 1)
@@ -109,13 +115,17 @@ def test_voxel_keys_match_numpy_backprojection():
         v = np.floor(world / 0.07).astype(np.int64) + (1 << 20)
         ref = (v[:, 0] << 42) | (v[:, 1] << 21) | v[:, 2]
         ref[d.reshape(-1) == 0] = EMPTY
-        got = keys[t * 768:(t + 1) * 768]
+        got = keys[t * 768 : (t + 1) * 768]
         # float32 vs float64 may put a point right on a voxel face into the neighbour
         assert (got == ref).mean() > 0.99
 
 
-CATS = {1: Category(1, "wall", False), 5: Category(5, "table", True), 6: Category(6, "chair", True),
-        7: Category(7, "sofa", True)}
+CATS = {
+    1: Category(1, "wall", False),
+    5: Category(5, "table", True),
+    6: Category(6, "chair", True),
+    7: Category(7, "sofa", True),
+}
 
 
 def _plane_view(shift_px: int, ids: np.ndarray, segs: dict[int, int], index: int) -> tuple[Frame, np.ndarray]:
@@ -125,8 +135,17 @@ def _plane_view(shift_px: int, ids: np.ndarray, segs: dict[int, int], index: int
     pose = np.eye(4)
     pose[0, 3] = shift_px * 2.0 / 40.0
     labels = PanopticLabels(ids.astype(np.int32), {i: Segment(i, c) for i, c in segs.items()}, CATS)
-    frame = Frame(index, index, float(index), f"f{index}", np.zeros((30, 40, 3), np.uint8), depth, intr,
-                  pose_gt=pose, pseudo_labels=labels)
+    frame = Frame(
+        index,
+        index,
+        float(index),
+        f"f{index}",
+        np.zeros((30, 40, 3), np.uint8),
+        depth,
+        intr,
+        pose_gt=pose,
+        pseudo_labels=labels,
+    )
     return frame, pose
 
 
@@ -164,8 +183,10 @@ def test_stl_makes_inconsistent_views_agree(persistent):
 
 
 def test_stl_persistent_keeps_ids_over_windows():
-    views = [_plane_view(s, np.where(_world_columns(s) < 30, 4 + t, 20 + t)[None].repeat(30, 0),
-                         {4 + t: 6, 20 + t: 5}, t) for t, s in enumerate([0, 3, 6, 9])]
+    views = [
+        _plane_view(s, np.where(_world_columns(s) < 30, 4 + t, 20 + t)[None].repeat(30, 0), {4 + t: 6, 20 + t: 5}, t)
+        for t, s in enumerate([0, 3, 6, 9])
+    ]
     stl = SpatialTemporalLifting(STLConfig(persistent=True, min_pixels=5), CATS)
     first = stl(views[:2]).labels
     second = stl(views[2:]).labels
@@ -188,8 +209,9 @@ def test_votes_follow_a_voxel_table_rehash():
     before, share_before = votes.winners(table.capacity)
     old = KeyTable(1024)
     old.table = table.table.clone()  # the table as it was, to look the keys up in
-    table.insert(torch.from_numpy(rng.choice(1 << 40, 3000, replace=False).astype(np.int64) + (1 << 41)),
-                 max_load=20.0)  # overflows: rehash into a larger table
+    table.insert(
+        torch.from_numpy(rng.choice(1 << 40, 3000, replace=False).astype(np.int64) + (1 << 41)), max_load=20.0
+    )  # overflows: rehash into a larger table
     assert table.capacity > 1024 and table.before_growth is not None
     votes.remap_voxels(table.slot_map())
     after, share_after = votes.winners(table.capacity)

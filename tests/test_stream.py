@@ -28,7 +28,6 @@ from tests.helpers import FAST
 from tests.helpers.fakes import tiny_scene
 
 
-
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     return tiny_scene(tmp_path_factory.mktemp("scene") / "s", frames=14, size="40x30")
@@ -39,14 +38,24 @@ def _frames_in(run_dir):
     return len(stamps)
 
 
-@pytest.mark.parametrize("sig, code, said", [(signal.SIGINT, 130, "interrupted"),
-                                             (signal.SIGTERM, 143, "terminated (SIGTERM)"),
-                                             (signal.SIGHUP, 129, "terminated (SIGHUP)")])
+@pytest.mark.parametrize(
+    "sig, code, said",
+    [
+        (signal.SIGINT, 130, "interrupted"),
+        (signal.SIGTERM, 143, "terminated (SIGTERM)"),
+        (signal.SIGHUP, 129, "terminated (SIGHUP)"),
+    ],
+)
 def test_signal_to_subprocess_then_resume(scene, tmp_path, sig, code, said):
     run_dir = tmp_path / "r"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.Popen([sys.executable, "-m", "panotaichi", "stream", str(scene), "--out", str(run_dir),
-                             "--no-panoptic", *FAST], stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "panotaichi", "stream", str(scene), "--out", str(run_dir), "--no-panoptic", *FAST],
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+    )
     traj = run_dir / "trajectory.txt"
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None:
@@ -81,8 +90,12 @@ def test_signal_to_subprocess_then_resume(scene, tmp_path, sig, code, said):
 def test_ctrl_c_again_while_exiting_still_exits_130(scene, tmp_path):
     run_dir = tmp_path / "r"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.Popen([sys.executable, "-m", "panotaichi", "stream", str(scene), "--out", str(run_dir),
-                             "--no-panoptic", *FAST], stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "panotaichi", "stream", str(scene), "--out", str(run_dir), "--no-panoptic", *FAST],
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     traj, deadline = run_dir / "trajectory.txt", time.time() + 120
     while time.time() < deadline and not (traj.is_file() and traj.read_text().count("\n") >= 2):
         time.sleep(0.05)
@@ -102,8 +115,13 @@ def test_ctrl_c_again_while_exiting_still_exits_130(scene, tmp_path):
 def _stream_until(scene, run_dir, frames: int, *args) -> None:
     """A `stream` subprocess SIGKILLed once its trajectory holds `frames` poses (it may hold more)."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.Popen([sys.executable, "-m", "panotaichi", "stream", str(scene), *args, *FAST],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "panotaichi", "stream", str(scene), *args, *FAST],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     traj, deadline = run_dir / "trajectory.txt", time.time() + 120
     while time.time() < deadline and proc.poll() is None:
         if traj.is_file() and len(traj.read_text().splitlines()) >= frames:
@@ -136,15 +154,27 @@ def test_killed_again_and_again_then_resumed_equals_one_run(scene, tmp_path):
     assert ok, out
     rrd = RrdContents(run_dir / "recording.rrd")
     logged = rrd.rows["world/camera"]["Transform3D:translation"]
-    assert sorted(logged) == list(range(14)) and all(len(v) == 1 for v in logged.values()), \
-        {k: len(v) for k, v in logged.items()}
+    assert sorted(logged) == list(range(14)) and all(len(v) == 1 for v in logged.values()), {
+        k: len(v) for k, v in logged.items()
+    }
     assert not list(run_dir.glob("recording.part*.rrd"))
 
 
 def test_failing_stage_exits_nonzero_with_outputs(scene, tmp_path, capsys):
     run_dir = tmp_path / "r"
-    rc = main(["stream", str(scene), "--out", str(run_dir), "--max-frames", "6", "--set",
-               "pipeline.fail_at=tracking:3", *FAST])
+    rc = main(
+        [
+            "stream",
+            str(scene),
+            "--out",
+            str(run_dir),
+            "--max-frames",
+            "6",
+            "--set",
+            "pipeline.fail_at=tracking:3",
+            *FAST,
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 1 and "stage tracking failed at frame 3" in err and str(run_dir) in err
     assert 1 <= _frames_in(run_dir) <= 3
@@ -159,14 +189,33 @@ def test_mcap_and_eval(scene, tmp_path):
 
     run_dir, bag = tmp_path / "r", tmp_path / "run.mcap"
     n = 5
-    assert main(["stream", str(scene), "--out", str(run_dir), "--max-frames", str(n), "--mcap", str(bag),
-                 "--eval", "--eval-every", "2", "--sequential", *FAST]) == 0
+    assert (
+        main(
+            [
+                "stream",
+                str(scene),
+                "--out",
+                str(run_dir),
+                "--max-frames",
+                str(n),
+                "--mcap",
+                str(bag),
+                "--eval",
+                "--eval-every",
+                "2",
+                "--sequential",
+                *FAST,
+            ]
+        )
+        == 0
+    )
     metrics = json.loads((run_dir / "metrics.json").read_text())
     assert metrics["status"] == "complete" and metrics["sequential"] is True
     ev = metrics["eval"]
     assert ev["frames"] == 3 and ev["ate_rmse_cm"] < 5.0 and ev["psnr"] > 10 and "pq" in ev
     assert sorted(p.name for p in (run_dir / "renders").glob("*.png")) == sorted(
-        f"frame{i:06d}{ext}" for i in (0, 2, 4) for ext in (".png", ".depth.png"))
+        f"frame{i:06d}{ext}" for i in (0, 2, 4) for ext in (".png", ".depth.png")
+    )
     assert sorted(p.name for p in (run_dir / "panoptic").glob("*.png")) == [f"frame{i:06d}.png" for i in (0, 2, 4)]
     assert (run_dir / "map.ply").is_file() and (run_dir / "config.toml").is_file()
 
@@ -176,10 +225,17 @@ def test_mcap_and_eval(scene, tmp_path):
         for schema, channel, message, proto in reader.iter_decoded_messages():
             counts[channel.topic, schema.name] += 1
             first.setdefault(channel.topic, proto)
-    assert counts == {(t, s): n for t, s in [
-        ("/camera/color", "foxglove.RawImage"), ("/camera/depth", "foxglove.RawImage"),
-        ("/camera/render", "foxglove.RawImage"), ("/camera/calibration", "foxglove.CameraCalibration"),
-        ("/camera/pose", "foxglove.PoseInFrame"), ("/tf", "foxglove.FrameTransform")]}
+    assert counts == {
+        (t, s): n
+        for t, s in [
+            ("/camera/color", "foxglove.RawImage"),
+            ("/camera/depth", "foxglove.RawImage"),
+            ("/camera/render", "foxglove.RawImage"),
+            ("/camera/calibration", "foxglove.CameraCalibration"),
+            ("/camera/pose", "foxglove.PoseInFrame"),
+            ("/tf", "foxglove.FrameTransform"),
+        ]
+    }
     img = first["/camera/color"]
     assert (img.width, img.height, img.encoding) == (40, 30, "rgb8")
     import cv2
@@ -206,8 +262,23 @@ def test_help_explains_every_option(capsys):
     with pytest.raises(SystemExit):
         main(["stream", "--help"])
     out = capsys.readouterr().out
-    for opt in ("--out", "--resume", "--gt-poses", "--no-panoptic", "--sequential", "--spawn", "--connect",
-                "--mcap", "--eval", "--eval-every", "--config", "--set", "--arch", "--max-frames", "--size"):
+    for opt in (
+        "--out",
+        "--resume",
+        "--gt-poses",
+        "--no-panoptic",
+        "--sequential",
+        "--spawn",
+        "--connect",
+        "--mcap",
+        "--eval",
+        "--eval-every",
+        "--config",
+        "--set",
+        "--arch",
+        "--max-frames",
+        "--size",
+    ):
         assert opt in out, opt
 
 
@@ -221,9 +292,24 @@ def test_options_map_to_config(scene, tmp_path):
     from panotaichi.commands.stream import build_config
     from panotaichi.config import PRESETS
 
-    args = build_parser().parse_args(["stream", str(scene), "--gt-poses", "--no-panoptic", "--sequential",
-                                      "--connect", "--mcap", "x.mcap", "--eval-every", "3", "--size", "32x24",
-                                      "--set", "pipeline.queue_size=5"])
+    args = build_parser().parse_args(
+        [
+            "stream",
+            str(scene),
+            "--gt-poses",
+            "--no-panoptic",
+            "--sequential",
+            "--connect",
+            "--mcap",
+            "x.mcap",
+            "--eval-every",
+            "3",
+            "--size",
+            "32x24",
+            "--set",
+            "pipeline.queue_size=5",
+        ]
+    )
     cfg = build_config(args)
     assert cfg.tracking.use_gt_poses and not cfg.panoptic.enabled and cfg.pipeline.sequential
     assert cfg.record.connect == "127.0.0.1:9876" and cfg.record.mcap == "x.mcap" and cfg.eval.eval_every == 3
@@ -246,8 +332,21 @@ def test_cpu_budget_below_config_and_options(tmp_path):
     paper = build_config(parse(["stream", str(wide)]), budget="paper")
     assert paper.tracking.iterations == 40 and paper.reader.max_width == 0
     (tmp_path / "mine.toml").write_text("[tracking]\niterations = 25\n")
-    mine = build_config(parse(["stream", str(wide), "--config", str(tmp_path / "mine.toml"), "--size", "160x120",
-                               "--set", "mapping.iterations=3"]), budget="cpu")
+    mine = build_config(
+        parse(
+            [
+                "stream",
+                str(wide),
+                "--config",
+                str(tmp_path / "mine.toml"),
+                "--size",
+                "160x120",
+                "--set",
+                "mapping.iterations=3",
+            ]
+        ),
+        budget="cpu",
+    )
     assert (mine.tracking.iterations, mine.mapping.iterations) == (25, 3)
     with open_scene(wide, mine.reader) as s:
         assert (s.intrinsics.width, s.intrinsics.height) == (160, 120)
@@ -259,13 +358,27 @@ def test_cpu_budget_below_config_and_options(tmp_path):
 
 
 def test_stream_says_which_budget_it_chose(scene, tmp_path, capsys):
-    assert main(["stream", str(scene), "--out", str(tmp_path / "r"), "--max-frames", "2", "--no-panoptic",
-                 *FAST]) == 0
+    assert main(["stream", str(scene), "--out", str(tmp_path / "r"), "--max-frames", "2", "--no-panoptic", *FAST]) == 0
     err = capsys.readouterr().err
     assert "budget cpu (chosen for the CPU): 40x30 frames, 4 tracking / 4 mapping iterations" in err
     assert "--budget paper" in err
-    assert main(["stream", str(scene), "--out", str(tmp_path / "p"), "--max-frames", "2", "--no-panoptic",
-                 "--budget", "paper", *FAST]) == 0
+    assert (
+        main(
+            [
+                "stream",
+                str(scene),
+                "--out",
+                str(tmp_path / "p"),
+                "--max-frames",
+                "2",
+                "--no-panoptic",
+                "--budget",
+                "paper",
+                *FAST,
+            ]
+        )
+        == 0
+    )
     assert "budget paper (asked for)" in capsys.readouterr().err
     saved = (tmp_path / "r" / "config.toml").read_text()
     assert "renders_every = 1" in saved and "max_width = 320" in saved  # --set over the budget's 5
@@ -294,8 +407,9 @@ def test_force_starts_a_run_over_and_leaves_other_files(scene, tmp_path, capsys)
     assert main(["stream", str(scene), "--out", str(run_dir), "--max-frames", "2", "--no-panoptic", *FAST]) == 2
     assert "--force to start it over" in capsys.readouterr().err
     assert main(["stream", str(scene), "--resume", str(run_dir), "--force", *FAST]) == 2
-    assert main(["stream", str(scene), "--out", str(run_dir), "--max-frames", "2", "--no-panoptic", "--force",
-                 *FAST]) == 0
+    assert (
+        main(["stream", str(scene), "--out", str(run_dir), "--max-frames", "2", "--no-panoptic", "--force", *FAST]) == 0
+    )
     assert _frames_in(run_dir) == 2 and (run_dir / "notes.txt").read_text() == "mine"
     assert sorted(RrdContents(run_dir / "recording.rrd").poses()) == [0, 1]
     assert len(list((run_dir / "renders").glob("*"))) == 2 * 2  # the first run's third frame is gone
@@ -308,20 +422,40 @@ def test_arch_without_such_a_device_is_one_line(scene, tmp_path):
     if is_arch_supported(ti.cuda):
         pytest.skip("this machine has a CUDA device")
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    p = subprocess.run([sys.executable, "-m", "panotaichi", "stream", str(scene), "--out", str(tmp_path / "r"),
-                        "--arch", "cuda", "--no-progress"], capture_output=True, text=True, env=env, timeout=120)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "panotaichi",
+            "stream",
+            str(scene),
+            "--out",
+            str(tmp_path / "r"),
+            "--arch",
+            "cuda",
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert p.returncode == 2 and "Traceback" not in p.stderr
-    assert p.stderr.strip().splitlines()[-1] == ("panotaichi stream: error: --arch cuda: Taichi found no cuda device "
-                                                 "on this machine (it would run on cpu); use --arch auto or --arch cpu")
+    assert p.stderr.strip().splitlines()[-1] == (
+        "panotaichi stream: error: --arch cuda: Taichi found no cuda device "
+        "on this machine (it would run on cpu); use --arch auto or --arch cpu"
+    )
 
 
 def test_unwritable_outputs_are_one_line_errors(scene, tmp_path, capsys):
     a_file = tmp_path / "taken"
     a_file.write_text("x")
-    for args, said in ((["--out", str(a_file)], "is a file, not a run folder"),
-                       (["--out", "/proc/panotaichi/run"], "cannot create the run folder"),
-                       (["--out", str(tmp_path / "r"), "--mcap", "/proc/panotaichi.mcap"], "--mcap: cannot write here"),
-                       (["--out", str(tmp_path / "r"), "--mcap", str(tmp_path)], "--mcap: is a folder")):
+    for args, said in (
+        (["--out", str(a_file)], "is a file, not a run folder"),
+        (["--out", "/proc/panotaichi/run"], "cannot create the run folder"),
+        (["--out", str(tmp_path / "r"), "--mcap", "/proc/panotaichi.mcap"], "--mcap: cannot write here"),
+        (["--out", str(tmp_path / "r"), "--mcap", str(tmp_path)], "--mcap: is a folder"),
+    ):
         assert main(["stream", str(scene), *args, *FAST]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert said in err[-1] and err[-1].startswith("panotaichi stream: error:")
@@ -361,8 +495,20 @@ def tiny_disk(tmp_path):
 def test_full_disk_is_reported_not_hidden(scene, tiny_disk, capsys, frames):
     """2 frames fill the disk while the run folder is finished, 10 while frames are recorded."""
     run_dir = tiny_disk / "run"
-    rc = main(["stream", str(scene), "--out", str(run_dir), "--max-frames", str(frames), "--size", "160x120",
-               "--no-panoptic", *FAST])
+    rc = main(
+        [
+            "stream",
+            str(scene),
+            "--out",
+            str(run_dir),
+            "--max-frames",
+            str(frames),
+            "--size",
+            "160x120",
+            "--no-panoptic",
+            *FAST,
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 1, err[-2000:]
     last = err.strip().splitlines()[-1]
@@ -411,13 +557,23 @@ def _broken_pose_late(scene, folder):
     (folder / "traj.txt").write_text("\n".join(lines) + "\n")
 
 
-@pytest.mark.parametrize("make_bad, said", [(lambda scene, p: p.mkdir(), "no known scene layout"),
-                                           (_broken_pose_late, "line 12: pose is not a rigid transform")])
+@pytest.mark.parametrize(
+    "make_bad, said",
+    [
+        (lambda scene, p: p.mkdir(), "no known scene layout"),
+        (_broken_pose_late, "line 12: pose is not a rigid transform"),
+    ],
+)
 def test_bad_scene_fails_before_taichi_starts(scene, tmp_path, make_bad, said):
     bad = tmp_path / "bad"
     make_bad(scene, bad)
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    p = subprocess.run([sys.executable, "-m", "panotaichi", "stream", str(bad), "--out", str(tmp_path / "r")],
-                       capture_output=True, text=True, env=env, timeout=120)
+    p = subprocess.run(
+        [sys.executable, "-m", "panotaichi", "stream", str(bad), "--out", str(tmp_path / "r")],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert p.returncode == 2 and said in p.stderr
     assert "[Taichi]" not in p.stderr + p.stdout and not (tmp_path / "r").exists()

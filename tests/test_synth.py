@@ -26,8 +26,9 @@ FRAMES = 12
 SIZE = "64x48"
 
 
-def reprojection_rel_error(depth_a: np.ndarray, pose_a: np.ndarray, depth_b: np.ndarray, pose_b: np.ndarray,
-                           K: np.ndarray) -> np.ndarray:
+def reprojection_rel_error(
+    depth_a: np.ndarray, pose_a: np.ndarray, depth_b: np.ndarray, pose_b: np.ndarray, K: np.ndarray
+) -> np.ndarray:
     """Back-project every valid pixel of view a, move it by the poses into view b, and return
     |depth b measures there - its z in b| / depth b for the points that land inside b."""
     H, W = depth_a.shape
@@ -47,8 +48,11 @@ def reprojection_rel_error(depth_a: np.ndarray, pose_a: np.ndarray, depth_b: np.
 
 
 def _hash_tree(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -171,6 +175,7 @@ def test_overwrite_replaces_a_longer_scene(tmp_path, capsys):
 
 # --------------------------------------------------------------------------- label noise
 
+
 def _toy_frame() -> tuple[np.ndarray, dict[int, Segment]]:
     """120x160: wall above floor; a table touching a chair; a small box; ids as the synth GT."""
     ids = np.full((120, 160), 1000, np.int32)
@@ -183,8 +188,23 @@ def _toy_frame() -> tuple[np.ndarray, dict[int, Segment]]:
 
 
 def _only(**rates) -> SynthConfig:
-    zero = {k: 0.0 for k in ("miss_small", "miss_any", "merge", "split", "confuse_thing", "confuse_stuff", "morph",
-                             "morph_px", "warp_px", "boundary_void", "spurious", "min_area")}
+    zero = {
+        k: 0.0
+        for k in (
+            "miss_small",
+            "miss_any",
+            "merge",
+            "split",
+            "confuse_thing",
+            "confuse_stuff",
+            "morph",
+            "morph_px",
+            "warp_px",
+            "boundary_void",
+            "spurious",
+            "min_area",
+        )
+    }
     return replace(SynthConfig(), **{**zero, **rates})
 
 
@@ -323,8 +343,7 @@ def test_default_noise_scores_well_below_ground_truth(scene):
         acc = PanopticAccumulator(CATEGORY_DICT)
         for f in frames:
             gt = f.gt_labels
-            out, segs = pseudo_labels(gt.ids, gt.segments, CATEGORY_DICT,
-                                      np.random.default_rng([7, f.index]), level)
+            out, segs = pseudo_labels(gt.ids, gt.segments, CATEGORY_DICT, np.random.default_rng([7, f.index]), level)
             acc.update(gt, PanopticLabels(out, segs, CATEGORY_DICT))
         pq.append(acc.result()["pq"])
     assert pq[0] == pytest.approx(100.0)

@@ -46,7 +46,8 @@ def test_colour_and_depth_match_a_numpy_reference(tmp_path):
     _write_mesh(tmp_path / "tri.ply", world, [[0, 1, 2]], RGB)
     _write_traj(tmp_path / "traj.txt", [c2w])
     (tmp_path / "cam_params.json").write_text(
-        '{"camera": {"w": 40, "h": 30, "fx": 30.0, "fy": 32.0, "cx": 19.5, "cy": 14.0, "scale": 6553.5}}')
+        '{"camera": {"w": 40, "h": 30, "fx": 30.0, "fy": 32.0, "cx": 19.5, "cy": 14.0, "scale": 6553.5}}'
+    )
     render_mesh(tmp_path / "tri.ply", tmp_path / "traj.txt", tmp_path / "out", progress=False)
 
     depth = cv2.imread(str(tmp_path / "out/results/depth000000.png"), cv2.IMREAD_UNCHANGED) / 6553.5
@@ -73,8 +74,21 @@ def test_render_mesh_writes_a_replica_scene(tmp_path, capsys):
     o3d.io.write_triangle_mesh(str(tmp_path / "box.ply"), box)
     poses = [_pose(0.05 * i, [0.02 * i, 0, 0]) for i in range(12)]
     _write_traj(tmp_path / "traj.txt", poses)
-    assert main(["render-mesh", str(tmp_path / "box.ply"), str(tmp_path / "traj.txt"), str(tmp_path / "out"),
-                 "--size", "60x34", "--frames", "11"]) == 0
+    assert (
+        main(
+            [
+                "render-mesh",
+                str(tmp_path / "box.ply"),
+                str(tmp_path / "traj.txt"),
+                str(tmp_path / "out"),
+                "--size",
+                "60x34",
+                "--frames",
+                "11",
+            ]
+        )
+        == 0
+    )
     sc = open_scene(tmp_path / "out")
     assert len(sc) == 11 and sc.intrinsics == Intrinsics(600, 600, 599.5, 339.5, 1200, 680).resized(60, 34)
     a, b = sc.frame(0), sc.frame(10)
@@ -100,8 +114,14 @@ def test_office0_depth_matches_the_real_frames(tmp_path):
 
 def test_pose_convention_on_rendered_office0(tmp_path):
     root = require_shared("replica-office0-sample")
-    render_mesh(root / "office0_mesh.ply", root / "office0/traj.txt", tmp_path / "out", size=(120, 68), frames=11,
-                progress=False)
+    render_mesh(
+        root / "office0_mesh.ply",
+        root / "office0/traj.txt",
+        tmp_path / "out",
+        size=(120, 68),
+        frames=11,
+        progress=False,
+    )
     sc = open_scene(tmp_path / "out")
     a, b = sc.frame(0), sc.frame(10)
     err = reprojection_rel_error(a.depth, a.pose_gt, b.depth, b.pose_gt, sc.intrinsics.K)
@@ -109,15 +129,18 @@ def test_pose_convention_on_rendered_office0(tmp_path):
     sc.close()
 
 
-@pytest.mark.parametrize("case, message", [
-    ("no_mesh", "mesh file not found"),
-    ("no_colours", "mesh has no vertex colours"),
-    ("not_a_mesh", "no faces found"),
-    ("no_traj", "trajectory file not found"),
-    ("nan_pose", "line 2: pose has NaN or inf"),
-    ("short_line", "line 1: expected 16 numbers"),
-    ("bad_size", "--size '0x10'"),
-])
+@pytest.mark.parametrize(
+    "case, message",
+    [
+        ("no_mesh", "mesh file not found"),
+        ("no_colours", "mesh has no vertex colours"),
+        ("not_a_mesh", "no faces found"),
+        ("no_traj", "trajectory file not found"),
+        ("nan_pose", "line 2: pose has NaN or inf"),
+        ("short_line", "line 1: expected 16 numbers"),
+        ("bad_size", "--size '0x10'"),
+    ],
+)
 def test_bad_input_gives_one_line_error(tmp_path, capsys, case, message):
     mesh, traj = tmp_path / "m.ply", tmp_path / "traj.txt"
     _write_mesh(mesh, TRI, [[0, 1, 2]], None if case == "no_colours" else RGB)
@@ -133,7 +156,9 @@ def test_bad_input_gives_one_line_error(tmp_path, capsys, case, message):
         mesh.write_text("ply\ngarbage\n")
     if case == "no_traj":
         traj.unlink()
-    args = ["render-mesh", str(mesh), str(traj), str(tmp_path / "out")] + (["--size", "0x10"] if case == "bad_size" else [])
+    args = ["render-mesh", str(mesh), str(traj), str(tmp_path / "out")] + (
+        ["--size", "0x10"] if case == "bad_size" else []
+    )
     assert main(args) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1

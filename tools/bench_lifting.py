@@ -46,12 +46,14 @@ def main() -> int:
     windows = [core.map(f, core.track(f).pose).window for f in frames]
     lifter.lift(windows[0])
     seconds = []
-    for window in windows[1:args.calls + 1]:
+    for window in windows[1 : args.calls + 1]:
         t0 = time.perf_counter()
         stats = lifter.lift(window)
         seconds.append(time.perf_counter() - t0)
-    print(f"lift: {' '.join(f'{s:.2f}' for s in seconds)} s/call, median {statistics.median(seconds):.2f} "
-          f"({stats.iterations} iterations, {core.gmap.n} Gaussians, {args.size})")
+    print(
+        f"lift: {' '.join(f'{s:.2f}' for s in seconds)} s/call, median {statistics.median(seconds):.2f} "
+        f"({stats.iterations} iterations, {core.gmap.n} Gaussians, {args.size})"
+    )
     return 0
 
 

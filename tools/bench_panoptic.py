@@ -90,8 +90,7 @@ def main(argv=None) -> int:
         for level in args.noise.split(","):
             where = out / f"synth_s{args.seed}_{args.size}_f{args.frames}_n{level}"
             if not where.exists():
-                synth_scene(where, SynthConfig(seed=args.seed, frames=args.frames, size=args.size,
-                                               noise=float(level)))
+                synth_scene(where, SynthConfig(seed=args.seed, frames=args.frames, size=args.size, noise=float(level)))
             scenes.append(where)
 
     results_path = out / "results.json"

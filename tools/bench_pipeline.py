@@ -17,7 +17,6 @@ threads can overlap on the CPU backend): a thread counting in a loop during a ~2
 against the same thread with the kernel idle.
 """
 
-
 # No `from __future__ import annotations` here: Taichi reads the kernel's annotations as objects.
 import argparse
 import json
@@ -83,8 +82,10 @@ def gil_probe() -> str:
     c2 = count[0]
     stop[0] = True
     t.join()
-    return (f"a Python thread counted {c1 - c0} times during a {busy_s:.2f} s Taichi kernel and "
-            f"{c2 - c1} times in the same time with no kernel running")
+    return (
+        f"a Python thread counted {c1 - c0} times during a {busy_s:.2f} s Taichi kernel and "
+        f"{c2 - c1} times in the same time with no kernel running"
+    )
 
 
 def main() -> int:
@@ -108,8 +109,13 @@ def main() -> int:
     if unknown:
         ap.error(f"unknown modes {sorted(unknown)}; known: {', '.join(MODES)}")
     info = backend.init(arch=args.arch)
-    scene = demo_scene(ROOT / "recordings" / f"bench-scene-{args.frames}-{args.size}-{args.seed}", args.frames,
-                       args.size, args.seed, progress=False)
+    scene = demo_scene(
+        ROOT / "recordings" / f"bench-scene-{args.frames}-{args.size}-{args.seed}",
+        args.frames,
+        args.size,
+        args.seed,
+        progress=False,
+    )
     base = load_config(preset="replica", overrides=parse_set([*DEMO_SETTINGS, *args.set]))
     runs: dict[str, list[dict]] = {mode: [] for mode in modes}
     with tempfile.TemporaryDirectory() as tmp:
@@ -121,22 +127,36 @@ def main() -> int:
                 out = Path(tmp) / f"{mode}-{rep}"
                 m = run(scene, cfg, out, progress=True)
                 ev = evaluate_run(out, scene, cfg.reader, cfg.eval, progress=False)
-                runs[mode].append({"fps": m["fps"], "seconds": m["seconds"], "frames": m["frames"],
-                                   "ate_rmse_cm": ev.get("ate_rmse_cm"), "psnr": ev.get("psnr"),
-                                   "pq": ev.get("pq"), "miou": ev.get("miou"),
-                                   "seconds_per_frame": m["seconds_per_frame"]})
+                runs[mode].append(
+                    {
+                        "fps": m["fps"],
+                        "seconds": m["seconds"],
+                        "frames": m["frames"],
+                        "ate_rmse_cm": ev.get("ate_rmse_cm"),
+                        "psnr": ev.get("psnr"),
+                        "pq": ev.get("pq"),
+                        "miou": ev.get("miou"),
+                        "seconds_per_frame": m["seconds_per_frame"],
+                    }
+                )
     med = {mode: _median_run(rs) for mode, rs in runs.items()}
-    print(f"\n{args.frames} frames at {args.size}, Taichi on {info.arch} ({info.device}); settings: "
-          f"{' '.join([*DEMO_SETTINGS, *args.set])}; median of {max(1, args.repeats)} run(s) per mode")
-    print(f"{'mode':<12}{'frames/s':>10}{'x first':>9}{'ATE cm':>9}{'PSNR':>8}{'PQ':>8}{'mIoU':>8}"
-          f"   frames/s of each run; s/frame per stage (median run)")
+    print(
+        f"\n{args.frames} frames at {args.size}, Taichi on {info.arch} ({info.device}); settings: "
+        f"{' '.join([*DEMO_SETTINGS, *args.set])}; median of {max(1, args.repeats)} run(s) per mode"
+    )
+    print(
+        f"{'mode':<12}{'frames/s':>10}{'x first':>9}{'ATE cm':>9}{'PSNR':>8}{'PQ':>8}{'mIoU':>8}"
+        f"   frames/s of each run; s/frame per stage (median run)"
+    )
     first = med[modes[0]]["fps"]
     for mode, r in med.items():
         stages = " ".join(f"{k}={v:.2f}" for k, v in r["seconds_per_frame"].items())
         each = ",".join(f"{x['fps']:.3f}" for x in runs[mode])
         fmt = lambda v, f: format(v, f) if v is not None else "-"  # noqa: E731
-        print(f"{mode:<12}{r['fps']:>10.3f}{r['fps'] / first:>9.3f}{fmt(r['ate_rmse_cm'], '>9.2f')}"
-              f"{fmt(r['psnr'], '>8.2f')}{fmt(r['pq'], '>8.2f')}{fmt(r['miou'], '>8.2f')}   {each}; {stages}")
+        print(
+            f"{mode:<12}{r['fps']:>10.3f}{r['fps'] / first:>9.3f}{fmt(r['ate_rmse_cm'], '>9.2f')}"
+            f"{fmt(r['psnr'], '>8.2f')}{fmt(r['pq'], '>8.2f')}{fmt(r['miou'], '>8.2f')}   {each}; {stages}"
+        )
     if args.json:
         Path(args.json).write_text(json.dumps({"median": med, "runs": runs}, indent=2) + "\n")
     return 0

@@ -56,8 +56,12 @@ def bench(model: str, images: list[np.ndarray], case: str) -> dict:
         lab = seg.segment(im)
         seconds.append(time.perf_counter() - t0)
         segments.append(len(lab.segments))
-    return {"median": statistics.median(seconds), "min": min(seconds), "max": max(seconds),
-            "segments": float(np.mean(segments))}
+    return {
+        "median": statistics.median(seconds),
+        "min": min(seconds),
+        "max": max(seconds),
+        "segments": float(np.mean(segments)),
+    }
 
 
 def main() -> int:

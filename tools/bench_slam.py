@@ -77,8 +77,14 @@ def score_run(scene_dir: str, run: Path, eval_every: int) -> dict:
         if frame.index % eval_every == 0:
             views.append((frame, pose))
     scene.close()
-    return {"scene": scene_dir, "run": str(run), "frames": len(est), "gaussians": core.gmap.n,
-            **trajectory_scores(est, ref), **view_scores(core, views)}
+    return {
+        "scene": scene_dir,
+        "run": str(run),
+        "frames": len(est),
+        "gaussians": core.gmap.n,
+        **trajectory_scores(est, ref),
+        **view_scores(core, views),
+    }
 
 
 def bench(args) -> dict:
@@ -104,11 +110,18 @@ def bench(args) -> dict:
             views.append((frame, r.pose))
     wall = time.perf_counter() - t0
     return {
-        "scene": args.scene, "frames": len(est), "size": f"{scene.intrinsics.width}x{scene.intrinsics.height}",
-        "settings": args.set, "gt_poses": args.gt_poses, **trajectory_scores(est, ref), **view_scores(core, views),
+        "scene": args.scene,
+        "frames": len(est),
+        "size": f"{scene.intrinsics.width}x{scene.intrinsics.height}",
+        "settings": args.set,
+        "gt_poses": args.gt_poses,
+        **trajectory_scores(est, ref),
+        **view_scores(core, views),
         "tracking_iterations_per_frame": float(np.mean(iters[1:] or [0])),
-        "tracking_s_per_frame": float(np.mean(t_track)), "mapping_s_per_frame": float(np.mean(t_map)),
-        "wall_s_per_frame": wall / max(len(est), 1), "gaussians": core.gmap.n,
+        "tracking_s_per_frame": float(np.mean(t_track)),
+        "mapping_s_per_frame": float(np.mean(t_map)),
+        "wall_s_per_frame": wall / max(len(est), 1),
+        "gaussians": core.gmap.n,
     }
 
 

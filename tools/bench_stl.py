@@ -106,19 +106,30 @@ def main(argv=None) -> int:
             kernel = 1000 * last["res"].kernel_seconds
             points = last["res"].points
             ref = median_ms(lambda: numpy_reference(views, args.voxel), max(1, args.runs // 2))
-            rows.append({"size": size, "T": args.frames, "source": source, "points": points,
-                         "stl_ms": round(total, 2), "taichi_ms": round(kernel, 2),
-                         "numpy_ref_ms": round(ref, 2), "points_per_s": round(points / total * 1000),
-                         "tracks": len(stl.track_thing)})
+            rows.append(
+                {
+                    "size": size,
+                    "T": args.frames,
+                    "source": source,
+                    "points": points,
+                    "stl_ms": round(total, 2),
+                    "taichi_ms": round(kernel, 2),
+                    "numpy_ref_ms": round(ref, 2),
+                    "points_per_s": round(points / total * 1000),
+                    "tracks": len(stl.track_thing),
+                }
+            )
     meta = {"arch": info.arch, "device": info.device, "machine": platform.processor() or platform.machine()}
     if args.json:
         print(json.dumps({"meta": meta, "rows": rows}, indent=1))
     else:
         print(f"STL on {meta['arch']} ({meta['device']})")
         for r in rows:
-            print(f"{r['size']:>8} T={r['T']} {r['source']}: {r['points']} points, STL {r['stl_ms']:.1f} ms/call "
-                  f"(Taichi {r['taichi_ms']:.1f} ms), {r['points_per_s'] / 1e6:.2f} M points/s; "
-                  f"numpy grouping+vote {r['numpy_ref_ms']:.1f} ms; {r['tracks']} tracks")
+            print(
+                f"{r['size']:>8} T={r['T']} {r['source']}: {r['points']} points, STL {r['stl_ms']:.1f} ms/call "
+                f"(Taichi {r['taichi_ms']:.1f} ms), {r['points_per_s'] / 1e6:.2f} M points/s; "
+                f"numpy grouping+vote {r['numpy_ref_ms']:.1f} ms; {r['tracks']} tracks"
+            )
     return 0
 
 

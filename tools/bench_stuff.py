@@ -98,36 +98,64 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=400, help="frames per synthetic sequence")
     ap.add_argument("--every", type=int, default=10, help="score every N-th frame of each sequence")
     ap.add_argument("--size", default="320x240", help="size of the scored scenes, WxH")
-    ap.add_argument("--timing-frames", type=int, default=20,
-                    help="the first N frames of the first seed are timed, at 320x240 and 640x480")
-    ap.add_argument("--noise", type=float, default=0.0,
-                    help="add depth noise of std NOISE * z^2 to the scored frames (a Kinect v1: about 0.0015)")
+    ap.add_argument(
+        "--timing-frames",
+        type=int,
+        default=20,
+        help="the first N frames of the first seed are timed, at 320x240 and 640x480",
+    )
+    ap.add_argument(
+        "--noise",
+        type=float,
+        default=0.0,
+        help="add depth noise of std NOISE * z^2 to the scored frames (a Kinect v1: about 0.0015)",
+    )
     ap.add_argument("--cache", type=Path, default=Path("/tmp"), help="folder holding the generated scenes")
     ap.add_argument("--json", action="store_true", help="print the result as JSON instead of a table")
     args = ap.parse_args(argv)
     cfg = StuffConfig()
     scenes = [cached_scene(args.cache, s, args.frames, args.size) for s in args.seeds]
     per, frames = score(scenes, args.every, cfg, args.noise)
-    timing = {size: time_at(cached_scene(args.cache, args.seeds[0], args.timing_frames, size), cfg, args.timing_frames)
-              for size in ("320x240", "640x480")}
+    timing = {
+        size: time_at(cached_scene(args.cache, args.seeds[0], args.timing_frames, size), cfg, args.timing_frames)
+        for size in ("320x240", "640x480")
+    }
     mean = {k: float(np.mean([v[k] for v in per.values()])) if per else 0.0 for k in ("pq", "sq", "rq")}
     if args.json:
-        print(json.dumps({"per_class": per, "mean": mean, "ms_median": timing, "seeds": args.seeds, "noise": args.noise,
-                          "frames_scored": frames}, indent=2))
+        print(
+            json.dumps(
+                {
+                    "per_class": per,
+                    "mean": mean,
+                    "ms_median": timing,
+                    "seeds": args.seeds,
+                    "noise": args.noise,
+                    "frames_scored": frames,
+                },
+                indent=2,
+            )
+        )
         return 0
-    print(f"seeds {args.seeds}, {frames} frames at {args.size} (every {args.every}th of {args.frames}), "
-          f"depth noise {args.noise} z^2")
+    print(
+        f"seeds {args.seeds}, {frames} frames at {args.size} (every {args.every}th of {args.frames}), "
+        f"depth noise {args.noise} z^2"
+    )
     print(f"{'class':<10}{'PQ':>7}{'SQ':>7}{'RQ':>7}{'TP':>5}{'FP':>5}{'FN':>5}")
     for name in STUFF_NAMES:
         r = per.get(name)
         if r is None:
             print(f"{name:<10}   not in the ground truth")
             continue
-        print(f"{name:<10}" + "".join(f"{r[k] / 100:7.3f}" for k in ("pq", "sq", "rq"))
-              + "".join(f"{r[k]:5d}" for k in ("tp", "fp", "fn")))
+        print(
+            f"{name:<10}"
+            + "".join(f"{r[k] / 100:7.3f}" for k in ("pq", "sq", "rq"))
+            + "".join(f"{r[k]:5d}" for k in ("tp", "fp", "fn"))
+        )
     print(f"{'stuff':<10}" + "".join(f"{mean[k] / 100:7.3f}" for k in ("pq", "sq", "rq")))
-    print(f"ms/frame (median of the first {args.timing_frames} frames of seed {args.seeds[0]}): "
-          + ", ".join(f"{size} {v:.1f}" for size, v in timing.items()))
+    print(
+        f"ms/frame (median of the first {args.timing_frames} frames of seed {args.seeds[0]}): "
+        + ", ".join(f"{size} {v:.1f}" for size, v in timing.items())
+    )
     return 0
 
 

@@ -31,16 +31,36 @@ def main() -> int:
         for r in range(args.runs):
             out = Path(tmp) / f"run{r}"
             t0 = time.perf_counter()
-            subprocess.run([str(exe), "synth", str(out), "--seed", str(args.seed), "--frames", str(args.frames),
-                            "--size", args.size, "--noise", str(args.noise)], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            subprocess.run(
+                [
+                    str(exe),
+                    "synth",
+                    str(out),
+                    "--seed",
+                    str(args.seed),
+                    "--frames",
+                    str(args.frames),
+                    "--size",
+                    args.size,
+                    "--noise",
+                    str(args.noise),
+                ],
+                check=True,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
             times.append(time.perf_counter() - t0)
             print(f"run {r}: {times[-1]:.1f} s", flush=True)
-        print(f"synth {args.frames} frames at {args.size}: median {statistics.median(times):.1f} s "
-              f"(runs: {', '.join(f'{t:.1f}' for t in times)})")
+        print(
+            f"synth {args.frames} frames at {args.size}: median {statistics.median(times):.1f} s "
+            f"(runs: {', '.join(f'{t:.1f}' for t in times)})"
+        )
         s = evaluate_labels(Path(tmp) / "run0", progress=False)
-        print(f"pseudo-labels at --noise {args.noise}: PQ {s['pq']:.1f} (things {s['pq_th']:.1f}, stuff "
-              f"{s['pq_st']:.1f}), SQ {s['sq']:.1f}, RQ {s['rq']:.1f}, mIoU {s['miou']:.1f}, "
-              f"scene-level PQ {s['pq_scene']:.1f}")
+        print(
+            f"pseudo-labels at --noise {args.noise}: PQ {s['pq']:.1f} (things {s['pq_th']:.1f}, stuff "
+            f"{s['pq_st']:.1f}), SQ {s['sq']:.1f}, RQ {s['rq']:.1f}, mIoU {s['miou']:.1f}, "
+            f"scene-level PQ {s['pq_scene']:.1f}"
+        )
     return 0
 
 

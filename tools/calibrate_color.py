@@ -82,8 +82,11 @@ def main() -> None:
         a, b = scene.frame(int(i)), scene.frame(int(i) + args.gap)
         pairs.append((a, b, pair_points(a, b, K, args.samples, rng)))
     start = error(np.array([K.fx, K.cx, K.cy, 0.0, 0.0]), pairs, K)
-    grid = [np.array([K.fx * s, K.cx, K.cy, x, 0.0]) for s in np.linspace(0.8, 1.2, 21)
-            for x in np.linspace(-0.05, 0.05, 11)]
+    grid = [
+        np.array([K.fx * s, K.cx, K.cy, x, 0.0])
+        for s in np.linspace(0.8, 1.2, 21)
+        for x in np.linspace(-0.05, 0.05, 11)
+    ]
     best, p = min(((error(q, pairs, K), tuple(q)) for q in grid))
     p = np.array(p)
     step = np.array([K.fx * 0.01, 2.0, 2.0, 0.005, 0.005])
@@ -99,8 +102,10 @@ def main() -> None:
                     p, best = q, e
         step /= 2
         print(f"round {r + 1}: error {best:.4f}  " + "  ".join(f"{n} {v:.4g}" for n, v in zip(NAMES, p)))
-    print(f"mean colour difference (0-1) of {sum(len(x[2][0]) for x in pairs)} point pairs: "
-          f"{start:.4f} as stored -> {best:.4f} registered")
+    print(
+        f"mean colour difference (0-1) of {sum(len(x[2][0]) for x in pairs)} point pairs: "
+        f"{start:.4f} as stored -> {best:.4f} registered"
+    )
 
 
 if __name__ == "__main__":

@@ -32,14 +32,14 @@ with contextlib.redirect_stdout(sys.stderr):
     from panotaichi.kernels.config import ALPHA_MIN, KernelConfig
     from panotaichi.slam.pose import quat_to_rotmat_torch
 
-CASES = {"ff320": (320, 240, 1), "ff640": (640, 480, 1), "ff1200": (1200, 680, 1),
-         "mapped": (320, 240, 5)}
+CASES = {"ff320": (320, 240, 1), "ff640": (640, 480, 1), "ff1200": (1200, 680, 1), "mapped": (320, 240, 5)}
 
 
 def synthetic_depth(width: int, height: int) -> torch.Tensor:
     """(H,W) metres: a slanted wall with ripples and a box in front (depth edges matter)."""
-    v, u = torch.meshgrid(torch.arange(height, dtype=torch.float32),
-                          torch.arange(width, dtype=torch.float32), indexing="ij")
+    v, u = torch.meshgrid(
+        torch.arange(height, dtype=torch.float32), torch.arange(width, dtype=torch.float32), indexing="ij"
+    )
     d = 2.5 + 0.8 * u / width + 0.1 * torch.sin(u / 23.0) * torch.cos(v / 17.0)
     box = (abs(u / width - 0.4) < 0.15) & (abs(v / height - 0.55) < 0.2)
     return torch.where(box, d - 1.2, d)
@@ -50,19 +50,20 @@ def scene(width: int, height: int, frames: int, device: str):
     f = 0.8 * width
     K = torch.tensor([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
     depth = synthetic_depth(width, height)
-    v, u = torch.meshgrid(torch.arange(height, dtype=torch.float32),
-                          torch.arange(width, dtype=torch.float32), indexing="ij")
+    v, u = torch.meshgrid(
+        torch.arange(height, dtype=torch.float32), torch.arange(width, dtype=torch.float32), indexing="ij"
+    )
     pts = torch.stack([(u - K[0, 2]) / f * depth, (v - K[1, 2]) / f * depth, depth], -1)
     pts = pts.reshape(-1, 3)
     g = torch.Generator().manual_seed(0)
-    means = torch.cat([pts + torch.tensor([0.1 * math.sin(2.4 * i), 0.05 * math.cos(2.4 * i), 0.0])
-                       * (i > 0) for i in range(frames)])
+    means = torch.cat(
+        [pts + torch.tensor([0.1 * math.sin(2.4 * i), 0.05 * math.cos(2.4 * i), 0.0]) * (i > 0) for i in range(frames)]
+    )
     n = means.shape[0]
     radius = means[:, 2] / f  # one pixel on screen, as SplaTAM initialises
     cols = torch.rand(n, 3, generator=g)
     opac = torch.full((n,), 0.5)
-    tensors = [means, cols, radius, opac, torch.rand(n, 3, generator=g), radius.clone(),
-               opac.clone(), K]
+    tensors = [means, cols, radius, opac, torch.rand(n, 3, generator=g), radius.clone(), opac.clone(), K]
     return [t.to(device) for t in tensors]
 
 
@@ -119,17 +120,20 @@ def profile_case(name: str, runs: int, layers: str, grads: str, device: str) -> 
     for t in leaves:
         t.requires_grad_(True)
     info = backend.info()
-    cfg = KernelConfig(dtype=_DTYPES[means.dtype], gpu=info.arch != "cpu", color=color,
-                       semantic=semantic, grad_appearance=grads == "all")
-    lay = ([(rgb, radius, opacity)] if color else []) + \
-        ([(sem, sem_radius, sem_opacity)] if semantic else [])
+    cfg = KernelConfig(
+        dtype=_DTYPES[means.dtype],
+        gpu=info.arch != "cpu",
+        color=color,
+        semantic=semantic,
+        grad_appearance=grads == "all",
+    )
+    lay = ([(rgb, radius, opacity)] if color else []) + ([(sem, sem_radius, sem_opacity)] if semantic else [])
     val_l, rad_l, opa_l = [torch.stack([t[i].detach() for t in lay]).contiguous() for i in range(3)]
     k4 = [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]
     sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
 
     def binning():
-        backend.launch(project_and_bin, cfg, means.detach(), rad_l, opa_l, val_l, k4, width,
-                       height)
+        backend.launch(project_and_bin, cfg, means.detach(), rad_l, opa_l, val_l, k4, width, height)
         sync()
 
     def forward():
@@ -154,18 +158,34 @@ def profile_case(name: str, runs: int, layers: str, grads: str, device: str) -> 
     t_bwd = median_ms(backward, runs)
     t_all = median_ms(fwd_bwd, runs)
     t_pose = median_ms(lambda: pose_autograd(means.detach()), runs)
-    pairs = sum(contributing_pairs(means.detach(), r.detach(), o.detach(), K, width, height)
-                for _, r, o in lay)
-    row = {"case": name, "width": width, "height": height, "gaussians": means.shape[0],
-           "layers": layers, "grads": grads, "contributing_pairs": pairs}
-    for key, (wall, cpu) in (("binning", t_bin), ("forward", t_fwd), ("backward", t_bwd),
-                             ("fwd_bwd", t_all), ("pose_autograd", t_pose)):
+    pairs = sum(contributing_pairs(means.detach(), r.detach(), o.detach(), K, width, height) for _, r, o in lay)
+    row = {
+        "case": name,
+        "width": width,
+        "height": height,
+        "gaussians": means.shape[0],
+        "layers": layers,
+        "grads": grads,
+        "contributing_pairs": pairs,
+    }
+    for key, (wall, cpu) in (
+        ("binning", t_bin),
+        ("forward", t_fwd),
+        ("backward", t_bwd),
+        ("fwd_bwd", t_all),
+        ("pose_autograd", t_pose),
+    ):
         row[f"{key}_ms"], row[f"{key}_cpu_ms"] = round(wall, 2), round(cpu, 2)
-    row.update({"binning_share": round(t_bin[0] / t_all[0], 3),
-            "pairs_per_s": round(pairs / (t_all[0] / 1e3)), "runs": runs,
-            "backend": info.arch, "device": info.device,
-            "machine": f"{platform.machine()} {platform.processor() or platform.node()}, "
-                       f"load {os.getloadavg()[0]:.1f}"})
+    row.update(
+        {
+            "binning_share": round(t_bin[0] / t_all[0], 3),
+            "pairs_per_s": round(pairs / (t_all[0] / 1e3)),
+            "runs": runs,
+            "backend": info.arch,
+            "device": info.device,
+            "machine": f"{platform.machine()} {platform.processor() or platform.node()}, load {os.getloadavg()[0]:.1f}",
+        }
+    )
     return row
 
 
@@ -175,14 +195,22 @@ def main(argv=None) -> int:
     ap.add_argument("--cases", default=",".join(CASES), help=f"comma list of {list(CASES)}")
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--layers", default="both", choices=["both", "color", "semantic"])
-    ap.add_argument("--grads", default="all", choices=["all", "means"],
-                    help="means: gradients w.r.t. means_cam only, as tracking needs")
+    ap.add_argument(
+        "--grads",
+        default="all",
+        choices=["all", "means"],
+        help="means: gradients w.r.t. means_cam only, as tracking needs",
+    )
     ap.add_argument("--json", action="store_true", help="one JSON object per case on stdout")
-    ap.add_argument("--stl", default="320x240,640x480", metavar="SIZES",
-                    help="also time Spatial-Temporal Lifting (T=4) at these sizes, via tools/bench_stl.py; "
-                         "empty to skip")
-    ap.add_argument("--no-pin", action="store_true",
-                    help="leave Taichi's CPU worker threads unpinned (see panotaichi/affinity.py)")
+    ap.add_argument(
+        "--stl",
+        default="320x240,640x480",
+        metavar="SIZES",
+        help="also time Spatial-Temporal Lifting (T=4) at these sizes, via tools/bench_stl.py; empty to skip",
+    )
+    ap.add_argument(
+        "--no-pin", action="store_true", help="leave Taichi's CPU worker threads unpinned (see panotaichi/affinity.py)"
+    )
     args = ap.parse_args(argv)
     names = [c for c in args.cases.split(",") if c]
     bad = [c for c in names if c not in CASES]
@@ -201,19 +229,24 @@ def main(argv=None) -> int:
         if args.json:
             print(json.dumps(row), flush=True)
         else:
-            print(f"{name:7s} {row['width']}x{row['height']} N={row['gaussians']:>7d} "
-                  f"pairs={row['contributing_pairs']:>8d}  bin {row['binning_ms']:7.2f} ms  "
-                  f"fwd {row['forward_ms']:7.2f} ms  bwd {row['backward_ms']:7.2f} ms  "
-                  f"fwd+bwd {row['fwd_bwd_ms']:7.2f} ms (cpu {row['fwd_bwd_cpu_ms']:.1f} ms)  "
-                  f"({100 * row['binning_share']:.0f}% bin)"
-                  f"  {row['pairs_per_s'] / 1e6:.1f} Mpairs/s  pose autograd "
-                  f"{row['pose_autograd_ms']:.2f} ms  [{row['backend']}, "
-                  f"{row['device']}]", flush=True)
+            print(
+                f"{name:7s} {row['width']}x{row['height']} N={row['gaussians']:>7d} "
+                f"pairs={row['contributing_pairs']:>8d}  bin {row['binning_ms']:7.2f} ms  "
+                f"fwd {row['forward_ms']:7.2f} ms  bwd {row['backward_ms']:7.2f} ms  "
+                f"fwd+bwd {row['fwd_bwd_ms']:7.2f} ms (cpu {row['fwd_bwd_cpu_ms']:.1f} ms)  "
+                f"({100 * row['binning_share']:.0f}% bin)"
+                f"  {row['pairs_per_s'] / 1e6:.1f} Mpairs/s  pose autograd "
+                f"{row['pose_autograd_ms']:.2f} ms  [{row['backend']}, "
+                f"{row['device']}]",
+                flush=True,
+            )
     if args.stl:
         # The STL kernel's own benchmark, run in this process on the same backend.
         import importlib.util
 
-        spec = importlib.util.spec_from_file_location("bench_stl", os.path.join(os.path.dirname(__file__), "bench_stl.py"))
+        spec = importlib.util.spec_from_file_location(
+            "bench_stl", os.path.join(os.path.dirname(__file__), "bench_stl.py")
+        )
         bench_stl = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(bench_stl)
         return bench_stl.main(["--arch", args.arch, "--sizes", args.stl] + (["--json"] if args.json else []))

@@ -66,7 +66,9 @@ def main() -> int:
     ap.add_argument("rrd", type=Path)
     ap.add_argument("out", type=Path)
     ap.add_argument("--size", default="1600x1000", help="viewer size in points; the PNG has this many pixels")
-    ap.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for loading, and again for a stable picture")
+    ap.add_argument(
+        "--timeout", type=float, default=120.0, help="seconds to wait for loading, and again for a stable picture"
+    )
     args = ap.parse_args()
     if not args.rrd.is_file():
         raise SystemExit(f"error: {args.rrd}: no such recording")
@@ -80,7 +82,10 @@ def main() -> int:
     with args.rrd.open("rb") as rrd:
         viewer = subprocess.Popen(
             [str(rerun), "--headless", "--bind", "127.0.0.1", "--port", str(port), "--window-size", args.size, "-"],
-            stdin=rrd, stdout=subprocess.DEVNULL, env={**os.environ, "RUST_LOG": "error"})
+            stdin=rrd,
+            stdout=subprocess.DEVNULL,
+            env={**os.environ, "RUST_LOG": "error"},
+        )
     try:
         client = connect_when_loaded(f"rerun+http://127.0.0.1:{port}/proxy", viewer, args.timeout)
         png = stable_screenshot(client, args.timeout)

@@ -63,26 +63,51 @@ def map_mb(run_dir: Path) -> tuple[int, int, float] | None:
 def make_scene(frames: int, size: str) -> Path:
     scene = ROOT / "recordings" / f"soak-scene-{frames}-{size}"
     if not (scene / "traj.txt").is_file():
-        subprocess.run([sys.executable, "-m", "panotaichi", "synth", str(scene), "--frames", str(frames),
-                        "--size", size, "--overwrite"], check=True, cwd=ROOT)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "panotaichi",
+                "synth",
+                str(scene),
+                "--frames",
+                str(frames),
+                "--size",
+                size,
+                "--overwrite",
+            ],
+            check=True,
+            cwd=ROOT,
+        )
     return scene
 
 
 def main() -> int:
     argv = sys.argv[1:]
-    extra = argv[argv.index("--") + 1:] if "--" in argv else ["--config", str(ROOT / "configs" / "cpu-fast.toml")]
+    extra = argv[argv.index("--") + 1 :] if "--" in argv else ["--config", str(ROOT / "configs" / "cpu-fast.toml")]
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--size", default="160x120")
     ap.add_argument("--every", type=int, default=50)
     ap.add_argument("--json", default=None)
-    args = ap.parse_args(argv[:argv.index("--")] if "--" in argv else argv)
+    args = ap.parse_args(argv[: argv.index("--")] if "--" in argv else argv)
     scene = make_scene(args.frames, args.size)
     samples = []
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = Path(tmp) / "run"
-        cmd = [sys.executable, "-m", "panotaichi", "stream", str(scene), "--out", str(run_dir), "--no-progress",
-               "--set", f"pipeline.checkpoint_every={args.every}", *extra]
+        cmd = [
+            sys.executable,
+            "-m",
+            "panotaichi",
+            "stream",
+            str(scene),
+            "--out",
+            str(run_dir),
+            "--no-progress",
+            "--set",
+            f"pipeline.checkpoint_every={args.every}",
+            *extra,
+        ]
         proc = subprocess.Popen(cmd, cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)))
         traj, target, t0 = run_dir / "trajectory.txt", args.every, time.time()
         print(f"{'frames':>7} {'seconds':>8} {'RSS MB':>8} {'Gaussians':>10} {'keyframes':>10} {'map MB':>8}")
@@ -91,11 +116,20 @@ def main() -> int:
             if done >= target:
                 time.sleep(1.0)  # the checkpoint of this frame is written once every stage is done with it
                 rss, m = rss_mb(proc.pid), map_mb(run_dir)
-                row = {"frames": done, "seconds": round(time.time() - t0, 1), "rss_mb": rss,
-                       "gaussians": m and m[0], "keyframes": m and m[1], "map_mb": m and round(m[2], 1)}
+                row = {
+                    "frames": done,
+                    "seconds": round(time.time() - t0, 1),
+                    "rss_mb": rss,
+                    "gaussians": m and m[0],
+                    "keyframes": m and m[1],
+                    "map_mb": m and round(m[2], 1),
+                }
                 samples.append(row)
-                print(f"{done:>7} {row['seconds']:>8} {rss or 0:>8.0f} {row['gaussians'] or 0:>10} "
-                      f"{row['keyframes'] or 0:>10} {row['map_mb'] or 0:>8.1f}", flush=True)
+                print(
+                    f"{done:>7} {row['seconds']:>8} {rss or 0:>8.0f} {row['gaussians'] or 0:>10} "
+                    f"{row['keyframes'] or 0:>10} {row['map_mb'] or 0:>8.1f}",
+                    flush=True,
+                )
                 target += args.every
             time.sleep(0.2)
         metrics = json.loads((run_dir / "metrics.json").read_text()) if (run_dir / "metrics.json").is_file() else {}

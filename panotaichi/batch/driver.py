@@ -52,8 +52,7 @@ def connect(address: str) -> bool:
     ray = import_ray()
     if ray.is_initialized():  # already connected (a notebook, a test): use that
         return False
-    quiet = dict(include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
-                 configure_logging=True)
+    quiet = dict(include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING, configure_logging=True)
     if address == "auto":
         ray.init(address="local", **quiet)
         return True
@@ -61,8 +60,10 @@ def connect(address: str) -> bool:
     try:
         socket.create_connection((host, port), timeout=5).close()
     except OSError as e:
-        raise UserError(f"the Ray cluster at {address} does not answer ({e.strerror or e}); start its head "
-                        f"with `ray start --head` or pass --ray auto for a local Ray") from None
+        raise UserError(
+            f"the Ray cluster at {address} does not answer ({e.strerror or e}); start its head "
+            f"with `ray start --head` or pass --ray auto for a local Ray"
+        ) from None
     quiet.pop("include_dashboard")
     try:
         ray.init(address=address, **quiet)
@@ -80,14 +81,17 @@ def check_resources(cpus: float, gpus: float) -> str:
     most_cpu = max((n.get("CPU", 0) for n in nodes), default=0)
     most_gpu = max((n.get("GPU", 0) for n in nodes), default=0)
     if cpus > most_cpu:
-        raise UserError(f"--cpus-per-run {cpus:g}: no node of the Ray cluster has that many CPUs (at most "
-                        f"{most_cpu:g})")
+        raise UserError(
+            f"--cpus-per-run {cpus:g}: no node of the Ray cluster has that many CPUs (at most {most_cpu:g})"
+        )
     if gpus > most_gpu:
-        raise UserError(f"--gpus-per-run {gpus:g}: no node of the Ray cluster has that many GPUs (at most "
-                        f"{most_gpu:g})")
+        raise UserError(
+            f"--gpus-per-run {gpus:g}: no node of the Ray cluster has that many GPUs (at most {most_gpu:g})"
+        )
     total = ray.cluster_resources()
-    return (f"{len(nodes)} node{'s' if len(nodes) != 1 else ''}, {total.get('CPU', 0):g} CPUs, "
-            f"{total.get('GPU', 0):g} GPUs")
+    return (
+        f"{len(nodes)} node{'s' if len(nodes) != 1 else ''}, {total.get('CPU', 0):g} CPUs, {total.get('GPU', 0):g} GPUs"
+    )
 
 
 def shutdown() -> None:
@@ -112,6 +116,7 @@ _caught: list[str] = []  # the name of the signal that stopped the batch (Ray's 
 def _stop_on(*signums) -> dict:
     """SIGTERM / SIGHUP raise KeyboardInterrupt (once) in the main thread, as Ctrl-C does;
     returns the handlers to restore."""
+
     def handler(signum, _frame):
         for s in signums:  # once: a second one while stopping is ignored
             signal.signal(s, signal.SIG_IGN)
@@ -123,8 +128,13 @@ def _stop_on(*signums) -> dict:
     return {s: signal.signal(s, handler) for s in signums}
 
 
-def run_jobs(jobs: list[Job], on_result: Callable[[Job, dict], None], done0: int = 0, total: int | None = None,
-             progress: bool = True) -> tuple[list[dict], bool]:
+def run_jobs(
+    jobs: list[Job],
+    on_result: Callable[[Job, dict], None],
+    done0: int = 0,
+    total: int | None = None,
+    progress: bool = True,
+) -> tuple[list[dict], bool]:
     """Run the jobs as Ray tasks; `on_result(job, result)` as each ends. Returns the results and
     whether Ctrl-C (or SIGTERM / SIGHUP) stopped the batch: then the running scenes were stopped
     as Ctrl-C stops a stream, and those not started have the status "not started"."""
@@ -137,8 +147,11 @@ def run_jobs(jobs: list[Job], on_result: Callable[[Job, dict], None], done0: int
             return batch.results, False
         except KeyboardInterrupt:
             what = f"terminated ({_caught[-1]})" if _caught else "interrupted"
-            tqdm.write(f"{what}: stopping {batch.running()} running scenes (each writes its checkpoint first); "
-                       f"Ctrl-C again to kill them", file=sys.stderr)
+            tqdm.write(
+                f"{what}: stopping {batch.running()} running scenes (each writes its checkpoint first); "
+                f"Ctrl-C again to kill them",
+                file=sys.stderr,
+            )
         batch.stop()
         return batch.results, True
     finally:
@@ -153,12 +166,21 @@ class _Tasks:
     def __init__(self, jobs, on_result, done0: int, total: int, progress: bool):
         self.ray = ray = import_ray()
         task = ray.remote(run_scene)
-        self.jobs = {task.options(num_cpus=j.cpus, num_gpus=j.gpus, max_retries=0, name=f"stream {j.name}")
-                     .remote(j): j for j in jobs}
+        self.jobs = {
+            task.options(num_cpus=j.cpus, num_gpus=j.gpus, max_retries=0, name=f"stream {j.name}").remote(j): j
+            for j in jobs
+        }
         self.pending, self.results, self.on_result = set(self.jobs), [], on_result
         self.done, self.failed = done0, 0
-        self.bar = tqdm(total=total, initial=done0, desc="batch", unit="scene", file=sys.stderr,
-                        disable=not progress, dynamic_ncols=True)
+        self.bar = tqdm(
+            total=total,
+            initial=done0,
+            desc="batch",
+            unit="scene",
+            file=sys.stderr,
+            disable=not progress,
+            dynamic_ncols=True,
+        )
 
     def running(self) -> int:
         return _running(self.jobs, self.pending)
@@ -180,16 +202,18 @@ class _Tasks:
                 result = {"name": name, "status": "not started", "error": "the batch was stopped first"}
             except Exception as e:  # the worker died (OOM killer, a node lost): the run folder keeps what it did
                 text = str(e).strip().splitlines()
-                result = {"name": name, "status": "failed",
-                          "error": f"the Ray task failed: {type(e).__name__}" + (f": {text[-1]}" if text else "")}
+                result = {
+                    "name": name,
+                    "status": "failed",
+                    "error": f"the Ray task failed: {type(e).__name__}" + (f": {text[-1]}" if text else ""),
+                }
             self._finish(ref, result)
 
     def wait(self) -> None:
         while self.pending:
             ready, _ = self.ray.wait(list(self.pending), num_returns=1, timeout=1.0)
             self._collect(ready)
-            self.bar.set_postfix_str(f"done {self.done}, running {self.running()}, failed {self.failed}",
-                                     refresh=True)
+            self.bar.set_postfix_str(f"done {self.done}, running {self.running()}, failed {self.failed}", refresh=True)
 
     def stop(self) -> None:
         """Cancel every task (a running one stops its stream as Ctrl-C would) and wait for them;

@@ -57,6 +57,7 @@ def unique_scenes(paths: list[str]) -> list[Path]:
 def run_names(scenes: list[Path]) -> list[str]:
     """A run folder name per scene: the scene's own name, or `parent-name` where two scenes
     share one (ScanNet's scene0000_00/ under two roots, TUM sequences called rgbd/)."""
+
     def base(p: Path) -> str:
         return p.name.removesuffix(".mcap") or "scene"
 
@@ -66,8 +67,10 @@ def run_names(scenes: list[Path]) -> list[str]:
     names = [base(p) if counts[base(p)] == 1 else f"{p.parent.name}-{base(p)}" for p in scenes]
     clash = sorted({n for n in names if names.count(n) > 1})
     if clash:
-        raise UserError(f"two scenes would share the run folder {clash[0]!r}: give scenes whose names (or "
-                        f"parent folder and name) differ, or run them in two batches")
+        raise UserError(
+            f"two scenes would share the run folder {clash[0]!r}: give scenes whose names (or "
+            f"parent folder and name) differ, or run them in two batches"
+        )
     return names
 
 

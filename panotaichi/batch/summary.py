@@ -40,18 +40,42 @@ COLUMNS = (
     Column("pq_scene", "scene PQ", "{:.1f}"),
 )
 # metrics.json's eval keys of the columns
-EVAL_KEYS = {"ate_cm": "ate_rmse_cm", "psnr_db": "psnr", "ssim": "ssim", "depth_l1_cm": "depth_l1_cm", "pq": "pq",
-             "sq": "sq", "rq": "rq", "miou": "miou", "pq_scene": "pq_scene"}
+EVAL_KEYS = {
+    "ate_cm": "ate_rmse_cm",
+    "psnr_db": "psnr",
+    "ssim": "ssim",
+    "depth_l1_cm": "depth_l1_cm",
+    "pq": "pq",
+    "sq": "sq",
+    "rq": "rq",
+    "miou": "miou",
+    "pq_scene": "pq_scene",
+}
 
 
-def row(name: str, status: str, metrics: dict | None, *, this_batch: str, wall_s: float | None = None,
-        error: str = "", run_dir: str = "") -> dict:
+def row(
+    name: str,
+    status: str,
+    metrics: dict | None,
+    *,
+    this_batch: str,
+    wall_s: float | None = None,
+    error: str = "",
+    run_dir: str = "",
+) -> dict:
     """A summary row from a run's metrics.json (None: the run wrote none)."""
     m = metrics or {}
     ev = m.get("eval") or {}
-    r = {"scene": name, "status": status, "this_batch": this_batch, "frames": m.get("frames"),
-         "s_per_frame": 1.0 / m["fps"] if m.get("fps") else None,
-         "wall_s": None if wall_s is None else round(wall_s, 1), "error": error, "run_dir": run_dir}
+    r = {
+        "scene": name,
+        "status": status,
+        "this_batch": this_batch,
+        "frames": m.get("frames"),
+        "s_per_frame": 1.0 / m["fps"] if m.get("fps") else None,
+        "wall_s": None if wall_s is None else round(wall_s, 1),
+        "error": error,
+        "run_dir": run_dir,
+    }
     for col, key in EVAL_KEYS.items():
         v = ev.get(key)
         r[col] = float(v) if isinstance(v, (int, float)) and math.isfinite(v) else None
@@ -78,8 +102,9 @@ def write_csv(path: Path, rows: list[dict]) -> None:
         w.writerow({k: "" if r.get(k) is None else r[k] for k in header})
     avg = means(rows)
     n = sum(r["status"] == "complete" for r in rows)
-    w.writerow({"scene": "mean", "status": f"{n} complete",
-                **{k: "" if v is None else round(v, 6) for k, v in avg.items()}})
+    w.writerow(
+        {"scene": "mean", "status": f"{n} complete", **{k: "" if v is None else round(v, 6) for k, v in avg.items()}}
+    )
     write_bytes(path, buf.getvalue().encode())
 
 
@@ -98,14 +123,18 @@ def markdown(rows: list[dict]) -> str:
         lines.append("| " + " | ".join([r["scene"], status, *(_cell(c, r.get(c.key)) for c in COLUMNS), wall]) + " |")
     n = sum(r["status"] == "complete" for r in rows)
     avg = means(rows)
-    lines.append("| " + " | ".join([f"**mean of {n} complete**", "",
-                                    *(_cell(c, avg[c.key]) for c in COLUMNS), ""]) + " |")
+    lines.append(
+        "| " + " | ".join([f"**mean of {n} complete**", "", *(_cell(c, avg[c.key]) for c in COLUMNS), ""]) + " |"
+    )
     errors = [r for r in rows if r.get("error")]
     if errors:
         lines += ["", "Not complete:", ""] + [f"- {r['scene']} ({r['status']}): {r['error']}" for r in errors]
-    lines += ["", "s/frame: the stream's own seconds per frame (its last invocation, for a resumed run); wall s: "
-                  "the whole stream process, start-up and evaluation included. ATE, depth L1 in cm; PQ, SQ, RQ, "
-                  "mIoU, scene PQ in %."]
+    lines += [
+        "",
+        "s/frame: the stream's own seconds per frame (its last invocation, for a resumed run); wall s: "
+        "the whole stream process, start-up and evaluation included. ATE, depth L1 in cm; PQ, SQ, RQ, "
+        "mIoU, scene PQ in %.",
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -134,14 +163,20 @@ def write_plot(path: Path, rows: list[dict], title: str) -> None:
         ax.barh(ys, [0 if v is None else v for v in vals], color="tab:blue")
         for y, (v, r) in enumerate(zip(vals, rows)):
             if v is None:
-                ax.text(0, y, f" {r['status']}" if r["status"] != "complete" else " -", va="center",
-                        color="tab:red" if r["status"] != "complete" else "grey", fontsize=8)
+                ax.text(
+                    0,
+                    y,
+                    f" {r['status']}" if r["status"] != "complete" else " -",
+                    va="center",
+                    color="tab:red" if r["status"] != "complete" else "grey",
+                    fontsize=8,
+                )
         if avg[c.key] is not None:
             ax.axvline(avg[c.key], color="black", linestyle="--", linewidth=1)
         ax.set_title(f"{c.title} ({'lower' if c.lower_better else 'higher'} is better)", fontsize=10)
         ax.grid(axis="x", alpha=0.3)
         ax.tick_params(axis="y", labelsize=8)
-    for ax in list(axes.flat)[len(cols):]:
+    for ax in list(axes.flat)[len(cols) :]:
         ax.axis("off")
     axes[0][0].set_yticks(ys, names)
     axes[0][0].invert_yaxis()

@@ -27,8 +27,16 @@ STOP_GRACE_S = 300  # after SIGTERM, how long the run may take to finish its fol
 
 def stream_argv(job: Job) -> list[str]:
     """The stream command line of a job (the options passed on come last, so they win)."""
-    argv = [sys.executable, "-m", "panotaichi", "stream", job.scene,
-            "--resume" if job.mode == RESUME else "--out", job.run_dir, "--no-progress"]
+    argv = [
+        sys.executable,
+        "-m",
+        "panotaichi",
+        "stream",
+        job.scene,
+        "--resume" if job.mode == RESUME else "--out",
+        job.run_dir,
+        "--no-progress",
+    ]
     if job.evaluate:
         argv.append("--eval")
     cores = os.cpu_count() or 1
@@ -64,8 +72,10 @@ def run_scene(job: Job) -> dict:
     t0, stopped = time.time(), False
     with open(run_dir / LOG, "a") as log:
         start = log.tell()
-        log.write(f"\n=== batch {job.batch_id} on {socket.gethostname()} at {time.strftime('%Y-%m-%d %H:%M:%S')}: "
-                  f"{' '.join(argv)}\n")
+        log.write(
+            f"\n=== batch {job.batch_id} on {socket.gethostname()} at {time.strftime('%Y-%m-%d %H:%M:%S')}: "
+            f"{' '.join(argv)}\n"
+        )
         log.flush()
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env)
@@ -93,9 +103,17 @@ def run_scene(job: Job) -> dict:
         status = "interrupted"
     else:
         status = "failed"
-    return {"name": job.name, "status": status, "rc": rc, "error": "" if status == "complete" else
-            (_stopped(metrics) if status == "interrupted" else error_line(tail, rc)),
-            "wall_s": wall, "host": socket.gethostname(), "metrics": metrics}
+    return {
+        "name": job.name,
+        "status": status,
+        "rc": rc,
+        "error": ""
+        if status == "complete"
+        else (_stopped(metrics) if status == "interrupted" else error_line(tail, rc)),
+        "wall_s": wall,
+        "host": socket.gethostname(),
+        "metrics": metrics,
+    }
 
 
 def _stopped(metrics: dict | None) -> str:

@@ -37,22 +37,47 @@ The stream options below are passed on to every scene's stream; --threads defaul
 def add_parser(subparsers) -> None:
     from panotaichi.commands.stream import add_run_options
 
-    p = subparsers.add_parser("batch", help="run stream on many scenes at once on Ray (local or a cluster), "
-                                            "with a results table and plot",
-                              description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "batch",
+        help="run stream on many scenes at once on Ray (local or a cluster), with a results table and plot",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("scenes", nargs="*", metavar="SCENE_DIR", help="scene folders (or .mcap files)")
-    p.add_argument("--list", metavar="FILE", default=None,
-                   help="also the scenes in FILE, one path a line (relative to the current folder; # comments)")
-    p.add_argument("--out", metavar="DIR", default=None,
-                   help="where the run folders and the summary go (default: recordings/batch-<YYYYmmdd-HHMMSS>; "
-                        "pass the same DIR again to skip complete scenes and resume the rest)")
-    p.add_argument("--ray", metavar="auto|ADDRESS", default="auto",
-                   help="auto: start a local Ray on this machine, stopped at the end (default); HOST:PORT or "
-                        "ray://HOST:PORT: join that running cluster")
-    p.add_argument("--cpus-per-run", type=float, default=1, metavar="N",
-                   help="CPU cores Ray reserves for each scene, and its Taichi threads (default: 1)")
-    p.add_argument("--gpus-per-run", type=float, default=0, metavar="G",
-                   help="GPUs Ray reserves for each scene (default: 0; 1 on a GPU cluster)")
+    p.add_argument(
+        "--list",
+        metavar="FILE",
+        default=None,
+        help="also the scenes in FILE, one path a line (relative to the current folder; # comments)",
+    )
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        default=None,
+        help="where the run folders and the summary go (default: recordings/batch-<YYYYmmdd-HHMMSS>; "
+        "pass the same DIR again to skip complete scenes and resume the rest)",
+    )
+    p.add_argument(
+        "--ray",
+        metavar="auto|ADDRESS",
+        default="auto",
+        help="auto: start a local Ray on this machine, stopped at the end (default); HOST:PORT or "
+        "ray://HOST:PORT: join that running cluster",
+    )
+    p.add_argument(
+        "--cpus-per-run",
+        type=float,
+        default=1,
+        metavar="N",
+        help="CPU cores Ray reserves for each scene, and its Taichi threads (default: 1)",
+    )
+    p.add_argument(
+        "--gpus-per-run",
+        type=float,
+        default=0,
+        metavar="G",
+        help="GPUs Ray reserves for each scene (default: 0; 1 on a GPU cluster)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar (the line per scene stays)")
     before = set(p._actions)
     add_run_options(p)
@@ -118,9 +143,19 @@ def plan_jobs(args: argparse.Namespace, out: Path, batch_id: str):
         state = run_state(run_dir)
         plan.append((name, scene, run_dir, state))
         if state != COMPLETE:
-            jobs.append(Job(name=name, scene=str(scene), run_dir=str(run_dir), mode=state, evaluate=has_gt,
-                            options=tuple(options), cpus=args.cpus_per_run, gpus=args.gpus_per_run,
-                            batch_id=batch_id))
+            jobs.append(
+                Job(
+                    name=name,
+                    scene=str(scene),
+                    run_dir=str(run_dir),
+                    mode=state,
+                    evaluate=has_gt,
+                    options=tuple(options),
+                    cpus=args.cpus_per_run,
+                    gpus=args.gpus_per_run,
+                    batch_id=batch_id,
+                )
+            )
     return plan, jobs
 
 
@@ -132,8 +167,12 @@ def _line(name: str, result: dict) -> str:
     bits = [f"{m.get('frames')} frames"]
     if m.get("fps"):
         bits.append(f"{1 / m['fps']:.2f} s/frame")
-    for key, label, unit in (("ate_rmse_cm", "ATE", " cm"), ("psnr", "PSNR", " dB"), ("pq", "PQ", ""),
-                             ("miou", "mIoU", "")):
+    for key, label, unit in (
+        ("ate_rmse_cm", "ATE", " cm"),
+        ("psnr", "PSNR", " dB"),
+        ("pq", "PQ", ""),
+        ("miou", "mIoU", ""),
+    ):
         if isinstance(ev.get(key), (int, float)):
             bits.append(f"{label} {ev[key]:.2f}{unit}")
     bits.append(f"wall {result['wall_s']:.0f} s")
@@ -156,8 +195,9 @@ def run(args: argparse.Namespace) -> int:
     rows: dict[str, dict] = {}
     for name, _, run_dir, state in plan:
         if state == COMPLETE:
-            rows[name] = summary.row(name, "complete", read_metrics(run_dir), this_batch="skipped",
-                                     run_dir=str(run_dir))
+            rows[name] = summary.row(
+                name, "complete", read_metrics(run_dir), this_batch="skipped", run_dir=str(run_dir)
+            )
         else:
             rows[name] = summary.row(name, "not started", None, this_batch=state, run_dir=str(run_dir))
     title = f"panotaichi batch {out}"
@@ -168,16 +208,24 @@ def run(args: argparse.Namespace) -> int:
         summary.write_markdown(out / "summary.md", ordered, title)
 
     def on_result(job, result):
-        rows[job.name] = summary.row(job.name, result["status"], result.get("metrics"), this_batch=job.mode,
-                                     wall_s=result.get("wall_s"), error=result.get("error", ""),
-                                     run_dir=job.run_dir)
+        rows[job.name] = summary.row(
+            job.name,
+            result["status"],
+            result.get("metrics"),
+            this_batch=job.mode,
+            wall_s=result.get("wall_s"),
+            error=result.get("error", ""),
+            run_dir=job.run_dir,
+        )
         tqdm.write(_line(job.name, result), file=sys.stderr)
         write_tables()
 
     interrupted = False
     if skipped:
-        print(f"panotaichi batch: {len(skipped)} of {len(plan)} scenes complete already, skipped: "
-              f"{', '.join(skipped)}", file=sys.stderr)
+        print(
+            f"panotaichi batch: {len(skipped)} of {len(plan)} scenes complete already, skipped: {', '.join(skipped)}",
+            file=sys.stderr,
+        )
     started = connect(args.ray) if jobs else False
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -189,10 +237,14 @@ def run(args: argparse.Namespace) -> int:
     if jobs:
         try:
             cluster = check_resources(args.cpus_per_run, args.gpus_per_run)
-            print(f"panotaichi batch: {len(jobs)} scenes on Ray ({cluster}; each run {args.cpus_per_run:g} CPU, "
-                  f"{args.gpus_per_run:g} GPU) -> {out}", file=sys.stderr)
-            _, interrupted = run_jobs(jobs, on_result, done0=len(skipped), total=len(plan),
-                                      progress=not args.no_progress)
+            print(
+                f"panotaichi batch: {len(jobs)} scenes on Ray ({cluster}; each run {args.cpus_per_run:g} CPU, "
+                f"{args.gpus_per_run:g} GPU) -> {out}",
+                file=sys.stderr,
+            )
+            _, interrupted = run_jobs(
+                jobs, on_result, done0=len(skipped), total=len(plan), progress=not args.no_progress
+            )
         finally:
             if started:
                 shutdown()
@@ -201,16 +253,23 @@ def run(args: argparse.Namespace) -> int:
     try:
         summary.write_plot(out / "summary.png", ordered, title)
     except ImportError as e:
-        print(f"panotaichi batch: warning: no summary.png, matplotlib is missing ({e}): "
-              "pip install matplotlib", file=sys.stderr)
+        print(
+            f"panotaichi batch: warning: no summary.png, matplotlib is missing ({e}): pip install matplotlib",
+            file=sys.stderr,
+        )
     complete = [r["scene"] for r in ordered if r["status"] == "complete"]
     others = [r for r in ordered if r["status"] != "complete"]
-    print(f"{len(complete)} of {len(ordered)} scenes complete; summary: {out / 'summary.md'} "
-          f"({out / 'summary.csv'}, {out / 'summary.png'})")
+    print(
+        f"{len(complete)} of {len(ordered)} scenes complete; summary: {out / 'summary.md'} "
+        f"({out / 'summary.csv'}, {out / 'summary.png'})"
+    )
     for r in others:
         print(f"  {r['scene']}: {r['status']}" + (f": {r['error']}" if r["error"] else ""))
     if interrupted:
-        print(f"panotaichi batch: stopped; finished: {', '.join(complete) or 'none'}. Run the same command "
-              f"again to resume the rest", file=sys.stderr)
+        print(
+            f"panotaichi batch: stopped; finished: {', '.join(complete) or 'none'}. Run the same command "
+            f"again to resume the rest",
+            file=sys.stderr,
+        )
         return 130
     return 0 if not others else 1

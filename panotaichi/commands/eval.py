@@ -26,17 +26,33 @@ Strict JSON has no infinity: the PSNR of identical images (inf) is written as nu
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("eval", help="score a run (or a scene's pseudo-labels) against ground truth",
-                              usage=USAGE, description=DESCRIPTION,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("paths", nargs="+", metavar="RUN_DIR SCENE_DIR",
-                   help="the run folder and the scene folder (only SCENE_DIR with --labels-only)")
-    p.add_argument("--labels-only", action="store_true",
-                   help="score the scene's panoptic_pred/ against its panoptic_gt/; takes only SCENE_DIR")
+    p = subparsers.add_parser(
+        "eval",
+        help="score a run (or a scene's pseudo-labels) against ground truth",
+        usage=USAGE,
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "paths",
+        nargs="+",
+        metavar="RUN_DIR SCENE_DIR",
+        help="the run folder and the scene folder (only SCENE_DIR with --labels-only)",
+    )
+    p.add_argument(
+        "--labels-only",
+        action="store_true",
+        help="score the scene's panoptic_pred/ against its panoptic_gt/; takes only SCENE_DIR",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.add_argument("--per-class", action="store_true", help="also list IoU and PQ/SQ/RQ of every class")
-    p.add_argument("--eval-every", type=int, default=None, metavar="N",
-                   help="score labels and renders of every N-th frame only (default: every frame)")
+    p.add_argument(
+        "--eval-every",
+        type=int,
+        default=None,
+        metavar="N",
+        help="score labels and renders of every N-th frame only (default: every frame)",
+    )
     add_reader_options(p)
     add_config_options(p)
     p.set_defaults(func=run)
@@ -48,8 +64,10 @@ def run(args: argparse.Namespace) -> int:
     want = 1 if args.labels_only else 2
     if len(args.paths) != want:
         got = " ".join(args.paths)
-        raise UserError(f"expected {'SCENE_DIR' if args.labels_only else 'RUN_DIR SCENE_DIR'}"
-                        f"{' with --labels-only' if args.labels_only else ''}, got {len(args.paths)} path(s): {got}")
+        raise UserError(
+            f"expected {'SCENE_DIR' if args.labels_only else 'RUN_DIR SCENE_DIR'}"
+            f"{' with --labels-only' if args.labels_only else ''}, got {len(args.paths)} path(s): {got}"
+        )
     cfg = config_from_args(args)
     if args.eval_every is not None:
         cfg = apply_overrides(cfg, {"eval": {"eval_every": args.eval_every}}, "--eval-every")

@@ -10,9 +10,12 @@ from panotaichi.io import open_scene
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("info", help="describe a scene: layout, frames, camera, depth, labels",
-                              description="Print the detected layout, frame count, resolution, intrinsics, "
-                                          "depth range and which poses and labels a scene has.")
+    p = subparsers.add_parser(
+        "info",
+        help="describe a scene: layout, frames, camera, depth, labels",
+        description="Print the detected layout, frame count, resolution, intrinsics, "
+        "depth range and which poses and labels a scene has.",
+    )
     p.add_argument("scene", metavar="SCENE", help="scene folder or .mcap file")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     add_reader_options(p)

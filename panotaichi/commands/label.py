@@ -33,13 +33,25 @@ An interrupted run continues where it stopped; --force labels every frame again.
 
 
 def add_parser(subparsers) -> None:
-    p = subparsers.add_parser("label", help="write 2D panoptic pseudo-labels (panoptic_pred/) with a segmenter",
-                              description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "label",
+        help="write 2D panoptic pseudo-labels (panoptic_pred/) with a segmenter",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("scene", metavar="SCENE", help="scene folder or .mcap file")
-    p.add_argument("--segmenter", default="yolov7-seg", metavar="NAME",
-                   help="yolov7-seg, yolov5s-seg or module:attribute (default: yolov7-seg)")
-    p.add_argument("--stuff", choices=["geometry", "none", "auto"], default="auto",
-                   help="floor / wall / ceiling from the depth image (auto: with a built-in segmenter)")
+    p.add_argument(
+        "--segmenter",
+        default="yolov7-seg",
+        metavar="NAME",
+        help="yolov7-seg, yolov5s-seg or module:attribute (default: yolov7-seg)",
+    )
+    p.add_argument(
+        "--stuff",
+        choices=["geometry", "none", "auto"],
+        default="auto",
+        help="floor / wall / ceiling from the depth image (auto: with a built-in segmenter)",
+    )
     p.add_argument("--out", metavar="DIR", default=None, help="labels folder (default: SCENE/panoptic_pred)")
     p.add_argument("--force", action="store_true", help="label every frame again, replacing what DIR holds")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: all cores)")
@@ -69,8 +81,11 @@ def run(args: argparse.Namespace) -> int:
         out = Path(args.out) if args.out else scene.root / "panoptic_pred"
         writer = label_writer(out, labeler, cfg.segment, args.force)
         todo = [i for i, e in enumerate(scene.entries) if e.name not in writer.done()]
-        print(f"panotaichi label: {scene.root} -> {out} ({labeler.name}; {len(scene) - len(todo)} of "
-              f"{len(scene)} frames done already)", file=sys.stderr)
+        print(
+            f"panotaichi label: {scene.root} -> {out} ({labeler.name}; {len(scene) - len(todo)} of "
+            f"{len(scene)} frames done already)",
+            file=sys.stderr,
+        )
         t0 = time.perf_counter()
         for i in tqdm(todo, desc="label", unit="frame", file=sys.stderr, disable=args.no_progress, dynamic_ncols=True):
             try:

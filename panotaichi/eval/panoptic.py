@@ -87,8 +87,7 @@ class _PQCounts:
             raise ValueError(f"{where} segments have category ids {bad[:5]} that are not in the label set")
         return pos
 
-    def match(self, pair_gt, pair_pred, inter, gt_area, gt_cat, gt_crowd, pred_area, pred_cat,
-              void_inter) -> None:
+    def match(self, pair_gt, pair_pred, inter, gt_area, gt_cat, gt_crowd, pred_area, pred_cat, void_inter) -> None:
         """Match the segments of one image (or one whole sequence) and add the counts.
 
         Segments are numbered 0..G-1 (ground truth) and 0..P-1 (prediction).
@@ -139,9 +138,16 @@ class _PQCounts:
                 out[name + suffix] = 100.0 * float(arr[use].mean()) if use.any() else None
             out["classes" + suffix] = int(use.sum())
         out["per_class"] = {
-            int(c): {"pq": 100 * float(pq[i]), "sq": 100 * float(sq[i]), "rq": 100 * float(rq[i]),
-                     "tp": int(self.tp[i]), "fp": int(self.fp[i]), "fn": int(self.fn[i])}
-            for i, c in enumerate(self.cat_ids) if n[i] > 0
+            int(c): {
+                "pq": 100 * float(pq[i]),
+                "sq": 100 * float(sq[i]),
+                "rq": 100 * float(rq[i]),
+                "tp": int(self.tp[i]),
+                "fp": int(self.fp[i]),
+                "fn": int(self.fn[i]),
+            }
+            for i, c in enumerate(self.cat_ids)
+            if n[i] > 0
         }
         return out
 
@@ -201,9 +207,17 @@ class PanopticAccumulator:
         gmap = np.cumsum(g_live) - 1
         pmap = np.cumsum(p_live) - 1
         both = (pg > 0) & (pp > 0)
-        self.counts.match(gmap[pg[both] - 1], pmap[pp[both] - 1], cnt[both],
-                          gt_area[g_live], g_cat[g_live], g_crowd[g_live],
-                          pred_area[p_live], p_cat[p_live], void_inter[p_live])
+        self.counts.match(
+            gmap[pg[both] - 1],
+            pmap[pp[both] - 1],
+            cnt[both],
+            gt_area[g_live],
+            g_cat[g_live],
+            g_crowd[g_live],
+            pred_area[p_live],
+            p_cat[p_live],
+            void_inter[p_live],
+        )
         self.frames += 1
 
     def result(self) -> dict:
@@ -273,9 +287,17 @@ class ScenePanopticAccumulator:
         gkeys = sorted(self._keys[0].items(), key=lambda kv: kv[1])
         pkeys = sorted(self._keys[1].items(), key=lambda kv: kv[1])
         pairs = np.array(list(self._pairs.keys()), np.int64).reshape(-1, 2)
-        counts.match(pairs[:, 0], pairs[:, 1], np.array(list(self._pairs.values()), np.int64),
-                     self._area[0], np.array([k[0] for k, _ in gkeys], np.int64), np.array(self._crowd, bool),
-                     self._area[1], np.array([k[0] for k, _ in pkeys], np.int64), self._void)
+        counts.match(
+            pairs[:, 0],
+            pairs[:, 1],
+            np.array(list(self._pairs.values()), np.int64),
+            self._area[0],
+            np.array([k[0] for k, _ in gkeys], np.int64),
+            np.array(self._crowd, bool),
+            self._area[1],
+            np.array([k[0] for k, _ in pkeys], np.int64),
+            self._void,
+        )
         out = counts.result()
         out["frames"] = self.frames
         return out
@@ -285,8 +307,14 @@ class ScenePanopticAccumulator:
 # Cross-view id consistency
 
 
-def covisible_correspondences(depth_a: np.ndarray, pose_a: np.ndarray, depth_b: np.ndarray, pose_b: np.ndarray,
-                              K: np.ndarray, rel_tol: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+def covisible_correspondences(
+    depth_a: np.ndarray,
+    pose_a: np.ndarray,
+    depth_b: np.ndarray,
+    pose_b: np.ndarray,
+    K: np.ndarray,
+    rel_tol: float = 0.05,
+) -> tuple[np.ndarray, np.ndarray]:
     """Pixels of view a that view b also sees, and where.
 
     depth (H,W) metres (0 = invalid), pose camera-to-world (4,4), K (3,3) shared. A pixel of a

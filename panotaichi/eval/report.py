@@ -41,7 +41,12 @@ from tqdm import tqdm
 from panotaichi.config import EvalConfig, ReaderConfig
 from panotaichi.errors import InputError, UserError
 from panotaichi.eval.image import MeanAccumulator, depth_l1, psnr, ssim
-from panotaichi.eval.panoptic import ConfusionAccumulator, IdConsistencyAccumulator, PanopticAccumulator, ScenePanopticAccumulator
+from panotaichi.eval.panoptic import (
+    ConfusionAccumulator,
+    IdConsistencyAccumulator,
+    PanopticAccumulator,
+    ScenePanopticAccumulator,
+)
 from panotaichi.eval.trajectory import trajectory_errors
 from panotaichi.geometry import read_tum_trajectory
 from panotaichi.io import open_scene
@@ -82,8 +87,9 @@ def write_render(run_dir: str | Path, name: str, color: np.ndarray, depth: np.nd
 def _check_size(shape: tuple[int, ...], frame: Frame, path: Path) -> None:
     H, W = frame.depth.shape
     if shape[:2] != (H, W):
-        raise InputError(f"is {shape[1]}x{shape[0]} but the scene's frames are {W}x{H} "
-                         f"(score at the run's size with --size)", path)
+        raise InputError(
+            f"is {shape[1]}x{shape[0]} but the scene's frames are {W}x{H} (score at the run's size with --size)", path
+        )
 
 
 def _first_output_size(run_dir: Path, labels: PanopticFolder | None) -> tuple[int, int] | None:
@@ -167,12 +173,17 @@ def _scene_reader_cfg(cfg_reader: ReaderConfig | None, size: tuple[int, int] | N
 
 
 def _frames(scene, progress: bool, what: str):
-    return tqdm(scene, total=len(scene), desc=what, unit="frame", file=sys.stderr, disable=not progress,
-                leave=False)
+    return tqdm(scene, total=len(scene), desc=what, unit="frame", file=sys.stderr, disable=not progress, leave=False)
 
 
-def evaluate_run(run_dir: str | Path, scene_dir: str | Path, cfg_reader: ReaderConfig | None = None,
-                 cfg_eval: EvalConfig | None = None, progress: bool = True, per_class: bool = False) -> dict:
+def evaluate_run(
+    run_dir: str | Path,
+    scene_dir: str | Path,
+    cfg_reader: ReaderConfig | None = None,
+    cfg_eval: EvalConfig | None = None,
+    progress: bool = True,
+    per_class: bool = False,
+) -> dict:
     """Score the run folder against the scene's ground truth; the dict has only the keys that apply
     (with `per_class`, also "per_class": class name -> its IoU and PQ figures).
 
@@ -227,31 +238,44 @@ def evaluate_run(run_dir: str | Path, scene_dir: str | Path, cfg_reader: ReaderC
                 used = True
             scored += used
         if labels is not None and scores.frames == 0:
-            raise InputError(f"none of the run's {len(labels.names())} label images is named after a scored "
-                             f"frame of {scene.root} (e.g. {labels.names()[:1]})", labels.folder)
+            raise InputError(
+                f"none of the run's {len(labels.names())} label images is named after a scored "
+                f"frame of {scene.root} (e.g. {labels.names()[:1]})",
+                labels.folder,
+            )
     if traj_path.is_file() and poses:
         t_est, p_est = read_tum_trajectory(traj_path)
         try:
             ate = trajectory_errors(t_est, p_est, np.array(stamps), np.array(poses), cfg.max_time_diff)
         except ValueError as e:
             raise InputError(f"{e} (the run's timestamps should be the frames' own, FORMATS.md)", traj_path) from None
-        out.update(ate_rmse_cm=ate["ate_rmse_cm"], ate_rmse_unaligned_cm=ate["ate_rmse_unaligned_cm"],
-                   ate_pairs=ate["pairs"])
+        out.update(
+            ate_rmse_cm=ate["ate_rmse_cm"], ate_rmse_unaligned_cm=ate["ate_rmse_unaligned_cm"], ate_pairs=ate["pairs"]
+        )
     for key, acc in (("psnr", psnr_acc), ("ssim", ssim_acc), ("depth_l1_cm", dl1)):
         if acc.mean() is not None:
             out[key] = acc.mean()
     if scores is not None:
         out.update(scores.result(per_class))
     if not out:
-        raise InputError(f"nothing to score: the scene {scene_dir} has no ground truth for what the run wrote "
-                         f"(poses for {TRAJECTORY}, panoptic_gt/ or poses for {PANOPTIC_DIR}/, frames for "
-                         f"{RENDERS_DIR}/)", run_dir)
+        raise InputError(
+            f"nothing to score: the scene {scene_dir} has no ground truth for what the run wrote "
+            f"(poses for {TRAJECTORY}, panoptic_gt/ or poses for {PANOPTIC_DIR}/, frames for "
+            f"{RENDERS_DIR}/)",
+            run_dir,
+        )
     out["frames"] = scored
     return out
 
 
-def evaluate_labels(scene_dir: str | Path, which: str = "pred", cfg_reader: ReaderConfig | None = None,
-                    cfg_eval: EvalConfig | None = None, progress: bool = True, per_class: bool = False) -> dict:
+def evaluate_labels(
+    scene_dir: str | Path,
+    which: str = "pred",
+    cfg_reader: ReaderConfig | None = None,
+    cfg_eval: EvalConfig | None = None,
+    progress: bool = True,
+    per_class: bool = False,
+) -> dict:
     """Score the scene's own labels (`which` = "pred": the pseudo-labels; "gt": ground truth
     against itself) against its panoptic_gt/, with the same label metrics as evaluate_run."""
     if which not in ("pred", "gt"):
@@ -264,8 +288,9 @@ def evaluate_labels(scene_dir: str | Path, which: str = "pred", cfg_reader: Read
         if not has:
             raise InputError(f"scene has no panoptic_{which}/ labels to score", scene.root)
         if not scene.has_gt_labels and not scene.has_poses:
-            raise InputError("scene has neither panoptic_gt/ nor poses: nothing to score the labels against",
-                             scene.root)
+            raise InputError(
+                "scene has neither panoptic_gt/ nor poses: nothing to score the labels against", scene.root
+            )
         scores = _LabelScores(scene.intrinsics.K, cfg, scene.has_poses)
         where = scene.root / f"panoptic_{which}"
         for frame in _frames(scene, progress, f"eval panoptic_{which}"):
@@ -281,16 +306,28 @@ def evaluate_labels(scene_dir: str | Path, which: str = "pred", cfg_reader: Read
 def format_table(scores: dict) -> str:
     """The scores as aligned `name  value unit` lines, in a fixed order."""
     rows = [
-        ("ate_rmse_cm", "ATE RMSE", "cm"), ("ate_rmse_unaligned_cm", "ATE RMSE (unaligned)", "cm"),
+        ("ate_rmse_cm", "ATE RMSE", "cm"),
+        ("ate_rmse_unaligned_cm", "ATE RMSE (unaligned)", "cm"),
         ("ate_pairs", "poses associated", ""),
-        ("psnr", "PSNR", "dB"), ("ssim", "SSIM", ""), ("depth_l1_cm", "depth L1", "cm"),
-        ("miou", "mIoU", "%"), ("pq", "PQ", "%"), ("sq", "SQ", "%"), ("rq", "RQ", "%"),
-        ("pq_th", "PQ things", "%"), ("pq_st", "PQ stuff", "%"),
-        ("pq_scene", "PQ scene-level", "%"), ("sq_scene", "SQ scene-level", "%"), ("rq_scene", "RQ scene-level", "%"),
-        ("pq_scene_th", "PQ scene-level things", "%"), ("pq_scene_st", "PQ scene-level stuff", "%"),
-        ("id_consistency", "id consistency", "%"), ("id_consistency_any", "id consistency (+void)", "%"),
+        ("psnr", "PSNR", "dB"),
+        ("ssim", "SSIM", ""),
+        ("depth_l1_cm", "depth L1", "cm"),
+        ("miou", "mIoU", "%"),
+        ("pq", "PQ", "%"),
+        ("sq", "SQ", "%"),
+        ("rq", "RQ", "%"),
+        ("pq_th", "PQ things", "%"),
+        ("pq_st", "PQ stuff", "%"),
+        ("pq_scene", "PQ scene-level", "%"),
+        ("sq_scene", "SQ scene-level", "%"),
+        ("rq_scene", "RQ scene-level", "%"),
+        ("pq_scene_th", "PQ scene-level things", "%"),
+        ("pq_scene_st", "PQ scene-level stuff", "%"),
+        ("id_consistency", "id consistency", "%"),
+        ("id_consistency_any", "id consistency (+void)", "%"),
         ("id_consistency_pairs", "id consistency pairs", ""),
-        ("id_gap", "id consistency gap", "frames"), ("label_frames", "frames with labels", ""),
+        ("id_gap", "id consistency gap", "frames"),
+        ("label_frames", "frames with labels", ""),
         ("frames", "frames scored", ""),
     ]
     lines = []
@@ -298,7 +335,9 @@ def format_table(scores: dict) -> str:
         if key not in scores:
             continue
         v = scores[key]
-        text = str(v) if isinstance(v, int) else ("inf" if math.isinf(v) else f"{v:.4f}" if key == "ssim" else f"{v:.2f}")
+        text = (
+            str(v) if isinstance(v, int) else ("inf" if math.isinf(v) else f"{v:.4f}" if key == "ssim" else f"{v:.2f}")
+        )
         lines.append(f"{name:<24}{text:>10} {unit}".rstrip())
     if "per_class" in scores:
         lines.append("")

@@ -79,8 +79,10 @@ def _check_camera(src: Source) -> None:
     K = src.intrinsics
     if not (np.all(np.isfinite([K.fx, K.fy, K.cx, K.cy])) and K.fx > 0 and K.fy > 0):
         where = src.details.get("camera")
-        raise InputError(f"the camera needs finite, positive focal lengths (fx={K.fx:g}, fy={K.fy:g}, "
-                         f"cx={K.cx:g}, cy={K.cy:g})", where if where and Path(where).exists() else src.root)
+        raise InputError(
+            f"the camera needs finite, positive focal lengths (fx={K.fx:g}, fy={K.fy:g}, cx={K.cx:g}, cy={K.cy:g})",
+            where if where and Path(where).exists() else src.root,
+        )
 
 
 def open_scene(path: str | Path, cfg: ReaderConfig | None = None, pseudo_labels: bool = True) -> Scene:

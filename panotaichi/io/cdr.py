@@ -41,7 +41,7 @@ class CdrReader:
     def _take(self, n: int) -> memoryview:
         if self.pos + n > len(self.buf):
             raise CdrError(f"message ends early (needs {self.pos + n} bytes, has {len(self.buf)})")
-        out = self.buf[self.pos:self.pos + n]
+        out = self.buf[self.pos : self.pos + n]
         self.pos += n
         return out
 

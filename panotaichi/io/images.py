@@ -39,8 +39,7 @@ def read_depth_png(path: Path, scale: float, invalid: tuple[int, ...] = (0,)) ->
         raise InputError("depth image does not decode", path)
     if raw.ndim != 2 or raw.dtype != np.uint16:
         chans = 1 if raw.ndim == 2 else raw.shape[2]
-        raise InputError(f"depth must be a single-channel 16-bit PNG, got {chans} channel(s) of {raw.dtype}",
-                         path)
+        raise InputError(f"depth must be a single-channel 16-bit PNG, got {chans} channel(s) of {raw.dtype}", path)
     depth = raw.astype(np.float32) / np.float32(scale)
     for v in invalid:  # one comparison per value: cheaper than np.isin on a whole frame
         depth[raw == v] = 0.0
@@ -55,8 +54,7 @@ def check_pose(T: np.ndarray, where: Path, what: str = "pose") -> np.ndarray:
     if not np.all(np.isfinite(T)):
         raise InputError(f"{what} has NaN or inf", where)
     if not is_valid_pose(T):
-        raise InputError(f"{what} is not a rigid transform (rotation not orthonormal or bottom row not 0 0 0 1)",
-                         where)
+        raise InputError(f"{what} is not a rigid transform (rotation not orthonormal or bottom row not 0 0 0 1)", where)
     return T
 
 
@@ -84,8 +82,10 @@ def read_pose_file(path: Path) -> np.ndarray | None:
 
 def check_same_size(color: np.ndarray, depth: np.ndarray, depth_path: Path | str) -> None:
     if depth.shape[:2] != color.shape[:2]:
-        raise InputError(f"depth is {depth.shape[1]}x{depth.shape[0]} but the colour image is "
-                         f"{color.shape[1]}x{color.shape[0]}", depth_path)
+        raise InputError(
+            f"depth is {depth.shape[1]}x{depth.shape[0]} but the colour image is {color.shape[1]}x{color.shape[0]}",
+            depth_path,
+        )
 
 
 def resize_color(color: np.ndarray, width: int, height: int) -> np.ndarray:

@@ -36,8 +36,12 @@ def encode_ids(ids: np.ndarray) -> np.ndarray:
 def parse_categories(items: list[dict], where: Path) -> dict[int, Category]:
     try:
         return {
-            int(c["id"]): Category(int(c["id"]), str(c["name"]), bool(c.get("isthing", 0)),
-                                   tuple(int(v) for v in c.get("color", (0, 0, 0)))[:3])
+            int(c["id"]): Category(
+                int(c["id"]),
+                str(c["name"]),
+                bool(c.get("isthing", 0)),
+                tuple(int(v) for v in c.get("color", (0, 0, 0)))[:3],
+            )
             for c in items
         }
     except (KeyError, TypeError, ValueError) as e:
@@ -59,8 +63,12 @@ class PanopticFolder:
             for ann in data["annotations"]:
                 stem = Path(ann["file_name"]).stem
                 self._segments[stem] = {
-                    int(s["id"]): Segment(int(s["id"]), int(s["category_id"]), bool(s.get("iscrowd", 0)),
-                                          None if s.get("score") is None else float(s["score"]))
+                    int(s["id"]): Segment(
+                        int(s["id"]),
+                        int(s["category_id"]),
+                        bool(s.get("iscrowd", 0)),
+                        None if s.get("score") is None else float(s["score"]),
+                    )
                     for s in ann["segments_info"]
                 }
         except InputError:
@@ -119,8 +127,14 @@ class PanopticWriter:
     folder to keep (`read_written`), so that an interrupted labelling continues.
     """
 
-    def __init__(self, folder: str | Path, categories: dict[int, Category], flush_every: int = 1,
-                 info: dict | None = None, annotations: list[dict] | None = None):
+    def __init__(
+        self,
+        folder: str | Path,
+        categories: dict[int, Category],
+        flush_every: int = 1,
+        info: dict | None = None,
+        annotations: list[dict] | None = None,
+    ):
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.categories = categories
@@ -144,23 +158,36 @@ class PanopticWriter:
                 continue
             s = segments[sid]
             rows, cols = np.nonzero(ids == sid)
-            info = {"id": sid, "category_id": s.category_id, "iscrowd": int(s.iscrowd), "area": int(area),
-                    "bbox": [int(cols.min()), int(rows.min()), int(cols.max() - cols.min() + 1),
-                             int(rows.max() - rows.min() + 1)]}
+            info = {
+                "id": sid,
+                "category_id": s.category_id,
+                "iscrowd": int(s.iscrowd),
+                "area": int(area),
+                "bbox": [
+                    int(cols.min()),
+                    int(rows.min()),
+                    int(cols.max() - cols.min() + 1),
+                    int(rows.max() - rows.min() + 1),
+                ],
+            }
             if s.score is not None:
                 info["score"] = float(s.score)
             infos.append(info)
         self._annotations = [a for a in self._annotations if Path(a["file_name"]).stem != stem]
-        self._annotations.append({"file_name": f"{stem}.png",
-                                  "image_id": stem if image_id is None else image_id,
-                                  "segments_info": infos})
+        self._annotations.append(
+            {"file_name": f"{stem}.png", "image_id": stem if image_id is None else image_id, "segments_info": infos}
+        )
         if len(self._annotations) % self.flush_every == 0:
             self.flush()
 
     def flush(self) -> None:
-        data = {"categories": [{"id": c.id, "name": c.name, "isthing": int(c.isthing), "color": list(c.color)}
-                               for c in self.categories.values()],
-                "annotations": self._annotations}
+        data = {
+            "categories": [
+                {"id": c.id, "name": c.name, "isthing": int(c.isthing), "color": list(c.color)}
+                for c in self.categories.values()
+            ],
+            "annotations": self._annotations,
+        }
         if self.info:
             data = {"info": self.info, **data}
         write_bytes(self.folder / JSON_NAME, json.dumps(data).encode())

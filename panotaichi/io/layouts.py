@@ -18,8 +18,14 @@ import numpy as np
 
 from panotaichi.errors import InputError
 from panotaichi.geometry import make_pose, quat_to_rotmat
-from panotaichi.io.images import (check_same_size, ground_truth_pose, read_color, read_depth_png, read_pose_file,
-                                  resize_color)
+from panotaichi.io.images import (
+    check_same_size,
+    ground_truth_pose,
+    read_color,
+    read_depth_png,
+    read_pose_file,
+    resize_color,
+)
 from panotaichi.io.registration import SEVEN_SCENES_COLOR, ColorCamera
 from panotaichi.types import Intrinsics
 
@@ -69,8 +75,9 @@ def _frame_number(name: str) -> int:
 
 def _check_native(color: np.ndarray, K: Intrinsics, path: Path) -> None:
     if color.shape[1] != K.width or color.shape[0] != K.height:
-        raise InputError(f"image is {color.shape[1]}x{color.shape[0]} but the scene's camera is "
-                         f"{K.width}x{K.height}", path)
+        raise InputError(
+            f"image is {color.shape[1]}x{color.shape[0]} but the scene's camera is {K.width}x{K.height}", path
+        )
 
 
 def _read_matrix(path: Path, rows: int, cols: int) -> np.ndarray:
@@ -150,8 +157,16 @@ class ReplicaSource(Source):
             fid = _frame_number(p.name)
             if poses is not None and fid >= len(poses):
                 raise InputError(f"truncated: {len(poses)} poses but frame {p.name} needs line {fid + 1}", traj)
-            self.entries.append(Entry(fid, float(fid), p.stem, p, results / f"depth{p.stem[5:]}.png",
-                                      None if poses is None else (fid, poses[fid])))
+            self.entries.append(
+                Entry(
+                    fid,
+                    float(fid),
+                    p.stem,
+                    p,
+                    results / f"depth{p.stem[5:]}.png",
+                    None if poses is None else (fid, poses[fid]),
+                )
+            )
 
     @staticmethod
     def _camera(root: Path, colors: list[Path]) -> tuple[Intrinsics, float, str]:
@@ -160,12 +175,19 @@ class ReplicaSource(Source):
             if path.is_file():
                 try:
                     cam = json.loads(path.read_text())["camera"]
-                    K = Intrinsics(float(cam["fx"]), float(cam["fy"]), float(cam["cx"]), float(cam["cy"]),
-                                   int(cam["w"]), int(cam["h"]))
+                    K = Intrinsics(
+                        float(cam["fx"]),
+                        float(cam["fy"]),
+                        float(cam["cx"]),
+                        float(cam["cy"]),
+                        int(cam["w"]),
+                        int(cam["h"]),
+                    )
                     scale = float(cam.get("scale", REPLICA_DEPTH_SCALE))
                 except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-                    raise InputError(f"expected {{\"camera\": {{\"w\",\"h\",\"fx\",\"fy\",\"cx\",\"cy\"}}}} "
-                                     f"({type(e).__name__}: {e})", path) from None
+                    raise InputError(
+                        f'expected {{"camera": {{"w","h","fx","fy","cx","cy"}}}} ({type(e).__name__}: {e})', path
+                    ) from None
                 if not (np.isfinite(scale) and scale > 0):
                     raise InputError(f"depth scale must be a positive number of units per metre, got {scale:g}", path)
                 w, h = _image_size(colors)
@@ -175,8 +197,11 @@ class ReplicaSource(Source):
         w, h = _image_size(colors)
         K = REPLICA_DEFAULT
         if (w, h) != (K.width, K.height):
-            raise InputError(f"no cam_params.json here or in the parent folder, and the images are {w}x{h}, "
-                             f"not the Replica default {K.width}x{K.height}", root)
+            raise InputError(
+                f"no cam_params.json here or in the parent folder, and the images are {w}x{h}, "
+                f"not the Replica default {K.width}x{K.height}",
+                root,
+            )
         return K, REPLICA_DEPTH_SCALE, "Replica default"
 
     @staticmethod
@@ -284,8 +309,10 @@ class TumSource(Source):
                 pose = (gt_line[k], gt_vals[k])
             self.entries.append(Entry(i, t, Path(name).stem, root / name, root / dep[j][1], pose))
         if not self.entries:
-            raise InputError(f"no colour frame has a depth frame{' and a pose' if self.has_poses else ''} "
-                             f"within {TUM_MAX_DT} s", root)
+            raise InputError(
+                f"no colour frame has a depth frame{' and a pose' if self.has_poses else ''} within {TUM_MAX_DT} s",
+                root,
+            )
 
     @staticmethod
     def _camera(root: Path, colors: list[Path]) -> tuple[Intrinsics, str]:
@@ -296,8 +323,11 @@ class TumSource(Source):
             return Intrinsics(*map(float, vals), w, h), str(path)
         m = re.search(r"(?:freiburg|fr)([123])", root.resolve().name.lower())
         if m is None:
-            raise InputError("cannot tell the camera: no intrinsics.txt ('fx fy cx cy') and the folder name "
-                             "has no Freiburg id (freiburg1/fr1, fr2, fr3)", root)
+            raise InputError(
+                "cannot tell the camera: no intrinsics.txt ('fx fy cx cy') and the folder name "
+                "has no Freiburg id (freiburg1/fr1, fr2, fr3)",
+                root,
+            )
         return Intrinsics(*TUM_CAMERAS[m.group(1)], w, h), f"Freiburg {m.group(1)} (from the folder name)"
 
     @staticmethod
@@ -360,14 +390,15 @@ class SevenScenesSource(Source):
         K = _read_matrix(path, 3, 3) if path.is_file() else None
         fx, fy, cx, cy = SEVEN_SCENES_DEFAULT if K is None else (K[0, 0], K[1, 1], K[0, 2], K[1, 2])
         self.intrinsics = Intrinsics(float(fx), float(fy), float(cx), float(cy), w, h)
-        self.details = {"camera": str(path) if K is not None else "7-Scenes default",
-                        "colour": "registered to depth" if register_color else "as stored"}
+        self.details = {
+            "camera": str(path) if K is not None else "7-Scenes default",
+            "colour": "registered to depth" if register_color else "as stored",
+        }
         self.entries = []
         for p in colors:
             stem = p.name.split(".")[0]  # frame-000012
             fid = _frame_number(stem)
-            self.entries.append(Entry(fid, float(fid), stem, p, root / f"{stem}.depth.png",
-                                      root / f"{stem}.pose.txt"))
+            self.entries.append(Entry(fid, float(fid), stem, p, root / f"{stem}.depth.png", root / f"{stem}.pose.txt"))
         # Poses are optional as a whole; once the first frame has one, every frame must.
         self.has_poses = self.entries[0].pose.is_file()
 
@@ -404,12 +435,22 @@ class ScanNetSource(Source):
         if not kpath.is_file():
             raise InputError("intrinsics not found", kpath)
         K = _read_matrix(kpath, 4, 4)
-        w, h = _image_size([root / "depth" / f"{p.stem}.png" for p in colors],
-                           read=lambda path: read_depth_png(path, 1000.0))
+        w, h = _image_size(
+            [root / "depth" / f"{p.stem}.png" for p in colors], read=lambda path: read_depth_png(path, 1000.0)
+        )
         self.intrinsics = _intrinsics_from_K(K, w, h)
         self.details = {"camera": str(kpath), "colour": "resized to the depth size"}
-        self.entries = [Entry(_frame_number(p.stem), float(_frame_number(p.stem)), p.stem, p,
-                              root / "depth" / f"{p.stem}.png", root / "pose" / f"{p.stem}.txt") for p in colors]
+        self.entries = [
+            Entry(
+                _frame_number(p.stem),
+                float(_frame_number(p.stem)),
+                p.stem,
+                p,
+                root / "depth" / f"{p.stem}.png",
+                root / "pose" / f"{p.stem}.txt",
+            )
+            for p in colors
+        ]
         self.has_poses = (root / "pose").is_dir()
 
     def load(self, e: Entry):

@@ -34,8 +34,12 @@ from panotaichi.types import Intrinsics
 
 MCAP_MAX_DT = 0.02  # seconds between a colour frame and its depth / pose
 DEPTH_ENCODINGS = ("16UC1", "mono16", "32FC1")
-IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage", "foxglove.RawImage",
-               "foxglove.CompressedImage")
+IMAGE_TYPES = (
+    "sensor_msgs/msg/Image",
+    "sensor_msgs/msg/CompressedImage",
+    "foxglove.RawImage",
+    "foxglove.CompressedImage",
+)
 CALIB_TYPES = ("sensor_msgs/msg/CameraInfo", "foxglove.CameraCalibration")
 POSE_TYPES = ("geometry_msgs/msg/PoseStamped", "foxglove.PoseInFrame")
 
@@ -69,8 +73,9 @@ def _raw_array(msg: RawImage, channels: int, dtype: str, where: str) -> np.ndarr
     item = np.dtype(dtype).itemsize
     row = msg.width * channels * item
     if msg.step < row or len(msg.data) < msg.step * msg.height:
-        raise ValueError(f"{where}: {len(msg.data)} bytes do not hold {msg.width}x{msg.height} "
-                         f"{msg.encoding} with step {msg.step}")
+        raise ValueError(
+            f"{where}: {len(msg.data)} bytes do not hold {msg.width}x{msg.height} {msg.encoding} with step {msg.step}"
+        )
     buf = np.frombuffer(msg.data, dtype=np.uint8, count=msg.step * msg.height).reshape(msg.height, msg.step)
     arr = buf[:, :row].copy().view((">" if msg.big_endian else "<") + dtype)
     return arr.reshape(msg.height, msg.width, channels) if channels > 1 else arr
@@ -222,11 +227,14 @@ class McapSource(Source):
         color_topics = [t for t in images if t not in depth_topics]
         if not color_topics or not depth_topics:
             found = ", ".join(f"{t} ({v.type_name})" for t, v in sorted(topics.items())) or "none"
-            raise InputError(f"needs a colour and a depth image topic ({', '.join(IMAGE_TYPES)}); "
-                             f"supported topics found: {found}", path)
+            raise InputError(
+                f"needs a colour and a depth image topic ({', '.join(IMAGE_TYPES)}); supported topics found: {found}",
+                path,
+            )
         self.color_topic, self.depth_topic = color_topics[0], depth_topics[0]
-        d0 = decode_depth_msg(self._fetch(self.depth_topic, images[self.depth_topic].times[0][1]),
-                              f"{path}:{self.depth_topic}")
+        d0 = decode_depth_msg(
+            self._fetch(self.depth_topic, images[self.depth_topic].times[0][1]), f"{path}:{self.depth_topic}"
+        )
         h, w = d0.shape
         calibs = [v.first for v in topics.values() if v.type_name in CALIB_TYPES]
         match = [c for c in calibs if (c.width, c.height) == (w, h)]
@@ -255,16 +263,24 @@ class McapSource(Source):
                 pose = pose_list[k][1]
             n = len(self.entries)
             self.entries.append(Entry(n, t, f"frame{n:06d}", log_time, depth_times[j][1], pose))
-        self.details = {"colour topic": self.color_topic, "depth topic": self.depth_topic,
-                        "camera topic": calib_topic, "pose topic": self.pose_topic or "none"}
+        self.details = {
+            "colour topic": self.color_topic,
+            "depth topic": self.depth_topic,
+            "camera topic": calib_topic,
+            "pose topic": self.pose_topic or "none",
+        }
         if not self.entries:
-            raise InputError(f"no {self.color_topic} frame has a {self.depth_topic} frame"
-                             f"{' and a pose' if pose_list else ''} within {MCAP_MAX_DT} s", path)
+            raise InputError(
+                f"no {self.color_topic} frame has a {self.depth_topic} frame"
+                f"{' and a pose' if pose_list else ''} within {MCAP_MAX_DT} s",
+                path,
+            )
 
     def _fetch(self, topic: str, log_time: int):
         with self._lock:
             for schema, channel, message in self._reader.iter_messages(
-                    topics=[topic], starting_at=log_time, ending_at=log_time):
+                topics=[topic], starting_at=log_time, ending_at=log_time
+            ):
                 return self._decode(schema, channel, message)
         raise InputError(f"{topic}: message at log time {log_time} vanished", self.path)
 
@@ -272,13 +288,15 @@ class McapSource(Source):
         try:
             cmsg = self._fetch(self.color_topic, e.color)
             color = decode_color_msg(cmsg, f"{self.color_topic} at {e.timestamp:.6f}")
-            depth = decode_depth_msg(self._fetch(self.depth_topic, e.depth),
-                                     f"{self.depth_topic} at {e.timestamp:.6f}")
+            depth = decode_depth_msg(self._fetch(self.depth_topic, e.depth), f"{self.depth_topic} at {e.timestamp:.6f}")
         except (McapError, DecodeError, CdrError, ValueError, struct.error) as err:
             raise InputError(f"{e.name}: {err}", self.path) from None
         if depth.shape != (self.intrinsics.height, self.intrinsics.width):
-            raise InputError(f"{e.name}: depth is {depth.shape[1]}x{depth.shape[0]}, the camera "
-                             f"{self.intrinsics.width}x{self.intrinsics.height}", self.path)
+            raise InputError(
+                f"{e.name}: depth is {depth.shape[1]}x{depth.shape[0]}, the camera "
+                f"{self.intrinsics.width}x{self.intrinsics.height}",
+                self.path,
+            )
         # A colour camera larger than the depth (as on ScanNet) is resized to the depth's size.
         color = resize_color(color, depth.shape[1], depth.shape[0])
         return color, depth, self.pose(e)

@@ -18,8 +18,13 @@ class Prefetcher:
     thread early and joins it.
     """
 
-    def __init__(self, load: Callable[[Any], Any], items: Iterable[Any], depth: int,
-                 recoverable: type[BaseException] | tuple = ()):
+    def __init__(
+        self,
+        load: Callable[[Any], Any],
+        items: Iterable[Any],
+        depth: int,
+        recoverable: type[BaseException] | tuple = (),
+    ):
         self._load = load
         self._items = items
         self._recoverable = recoverable

@@ -34,8 +34,9 @@ class ColorCamera:
 
     def scaled(self, sx: float, sy: float) -> "ColorCamera":
         """The same camera for its image resampled by (sx, sy), pixel centres as in Intrinsics.resized."""
-        return ColorCamera(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5,
-                           self.offset)
+        return ColorCamera(
+            self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, self.offset
+        )
 
 
 # 7-Scenes' Kinect v1 colour camera, estimated from redkitchen frames 0-399 with their poses by

@@ -31,8 +31,11 @@ MIN_VALID_DEPTH = 0.005  # of the pixels: below it a frame cannot be tracked or 
 def _check_depth_coverage(depth: np.ndarray, e: Entry, root: Path) -> None:
     valid = float(np.count_nonzero(depth > 0)) / max(depth.size, 1)
     if valid < MIN_VALID_DEPTH:
-        raise InputError(f"the depth of {e.name} is valid at {valid:.1%} of its pixels (a blank frame); "
-                         f"--skip-bad-frames passes over such frames", e.depth if isinstance(e.depth, Path) else root)
+        raise InputError(
+            f"the depth of {e.name} is valid at {valid:.1%} of its pixels (a blank frame); "
+            f"--skip-bad-frames passes over such frames",
+            e.depth if isinstance(e.depth, Path) else root,
+        )
 
 
 class PoseCheck(NamedTuple):
@@ -62,8 +65,9 @@ def output_size(native: Intrinsics, cfg: ReaderConfig) -> tuple[int, int]:
         return native.width, native.height
     size = round(native.width * cfg.scale), round(native.height * cfg.scale)
     if min(size) < MIN_SIDE:
-        raise ConfigError(f"--scale {cfg.scale:g}: gives {size[0]}x{size[1]} frames; they need at least "
-                          f"{MIN_SIDE} pixels a side")
+        raise ConfigError(
+            f"--scale {cfg.scale:g}: gives {size[0]}x{size[1]} frames; they need at least {MIN_SIDE} pixels a side"
+        )
     return size
 
 
@@ -83,8 +87,10 @@ class Scene:
 
     def __init__(self, source: Source, cfg: ReaderConfig, pseudo_labels: bool = True):
         if cfg.start < 0 or cfg.stride < 1 or cfg.max_frames < 0:
-            raise ConfigError(f"reader: need start >= 0, stride >= 1, max_frames >= 0 "
-                              f"(got {cfg.start}, {cfg.stride}, {cfg.max_frames})")
+            raise ConfigError(
+                f"reader: need start >= 0, stride >= 1, max_frames >= 0 "
+                f"(got {cfg.start}, {cfg.stride}, {cfg.max_frames})"
+            )
         self._src = source
         self.cfg = cfg
         self.layout = source.layout
@@ -92,14 +98,17 @@ class Scene:
         n_all = len(source.entries)
         if cfg.start >= n_all:
             raise ConfigError(f"--start {cfg.start} is past the last frame ({n_all} frames in {source.root})")
-        entries = source.entries[cfg.start::cfg.stride]
-        self.entries: list[Entry] = entries[:cfg.max_frames] if cfg.max_frames else entries
+        entries = source.entries[cfg.start :: cfg.stride]
+        self.entries: list[Entry] = entries[: cfg.max_frames] if cfg.max_frames else entries
         self.native_frames = n_all
         self.native_intrinsics = source.intrinsics
         self.details = dict(source.details)
         w, h = output_size(source.intrinsics, cfg)
-        self.intrinsics = source.intrinsics.resized(w, h) if (w, h) != (source.intrinsics.width,
-                                                                        source.intrinsics.height) else source.intrinsics
+        self.intrinsics = (
+            source.intrinsics.resized(w, h)
+            if (w, h) != (source.intrinsics.width, source.intrinsics.height)
+            else source.intrinsics
+        )
         self.has_poses = source.has_poses
         self.stored = StoredColor(source.color_camera, (source.intrinsics.width, source.intrinsics.height))
         self.keep_stored_color = False
@@ -125,16 +134,19 @@ class Scene:
 
     # ---------------------------------------------------------------- decoding one frame
 
-    def _load_labels(self, folder: PanopticFolder | None, stems: set[str], e: Entry,
-                     native: tuple[int, int], depth: np.ndarray) -> PanopticLabels | None:
+    def _load_labels(
+        self, folder: PanopticFolder | None, stems: set[str], e: Entry, native: tuple[int, int], depth: np.ndarray
+    ) -> PanopticLabels | None:
         if folder is None or e.name not in stems:
             return None  # this frame is not annotated
         lab = folder.load(e.name)
         h, w = lab.ids.shape
         # Labels may come at another resolution (ScanNet's colour size); the same aspect is required.
         if abs(w / h - native[0] / native[1]) > 0.01 * native[0] / native[1]:
-            raise InputError(f"label image is {w}x{h}, which does not fit frames of {native[0]}x{native[1]}",
-                             folder.folder / f"{e.name}.png")
+            raise InputError(
+                f"label image is {w}x{h}, which does not fit frames of {native[0]}x{native[1]}",
+                folder.folder / f"{e.name}.png",
+            )
         lab.ids = self.stored.ids_to_frame(lab.ids, depth, self.intrinsics)
         return lab
 
@@ -151,8 +163,14 @@ class Scene:
         W, H = self.intrinsics.width, self.intrinsics.height
         depth = np.ascontiguousarray(resize_nearest(depth_native, W, H), dtype=np.float32)
         return Frame(
-            index=i, frame_id=e.frame_id, timestamp=e.timestamp, name=e.name,
-            color=resize_color(color, W, H), depth=depth, intrinsics=self.intrinsics, pose_gt=pose,
+            index=i,
+            frame_id=e.frame_id,
+            timestamp=e.timestamp,
+            name=e.name,
+            color=resize_color(color, W, H),
+            depth=depth,
+            intrinsics=self.intrinsics,
+            pose_gt=pose,
             pseudo_labels=self._load_labels(self._pred, self._pred_stems, e, native, depth),
             gt_labels=self._load_labels(self._gt, self._gt_stems, e, native, depth),
             stored_color=stored if self.keep_stored_color else None,
@@ -182,10 +200,16 @@ class Scene:
         names = [e.name for e in self._src.entries]
         K = self.native_intrinsics
         depth = self._first_depth()
-        return {"layout": self.layout, "frames": len(names), "first": names[0], "last": names[-1],
-                "names_sha1": hashlib.sha1("\n".join(names).encode()).hexdigest()[:16],
-                "first_depth_sha1": hashlib.sha1(np.ascontiguousarray(depth).tobytes()).hexdigest()[:16],
-                "camera": [round(float(v), 3) for v in (K.fx, K.fy, K.cx, K.cy)], "size": [K.width, K.height]}
+        return {
+            "layout": self.layout,
+            "frames": len(names),
+            "first": names[0],
+            "last": names[-1],
+            "names_sha1": hashlib.sha1("\n".join(names).encode()).hexdigest()[:16],
+            "first_depth_sha1": hashlib.sha1(np.ascontiguousarray(depth).tobytes()).hexdigest()[:16],
+            "camera": [round(float(v), 3) for v in (K.fx, K.fy, K.cx, K.cy)],
+            "size": [K.width, K.height],
+        }
 
     def check_poses(self) -> PoseCheck:
         """Read every frame's ground-truth pose (no images decoded): how many are lost (not finite,
@@ -236,4 +260,3 @@ class Scene:
 
     def __exit__(self, *exc) -> None:
         self.close()
-

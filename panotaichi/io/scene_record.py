@@ -38,8 +38,10 @@ def mismatch(old: dict | None, new: dict, keys=None) -> str | None:
     diff = [k for k in keys if old.get(k) != new.get(k)]
     if not diff:
         return None
-    return (f"made on {old.get('path')} ({old.get('layout')}, {old.get('frames')} frames), which differs from "
-            f"{new.get('path')} in {', '.join(diff)}")
+    return (
+        f"made on {old.get('path')} ({old.get('layout')}, {old.get('frames')} frames), which differs from "
+        f"{new.get('path')} in {', '.join(diff)}"
+    )
 
 
 def check_resume(run_dir: Path, new: dict) -> None:

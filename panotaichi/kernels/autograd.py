@@ -18,8 +18,7 @@ import torch
 
 from panotaichi import backend
 from panotaichi.kernels.binning import bin_pairs, chunk_counts
-from panotaichi.kernels.config import (BSTATE, FSTATE, GDATA, GOUT, LAYERS, NEAR, NOT_STOPPED,
-                                       TILE, KernelConfig)
+from panotaichi.kernels.config import BSTATE, FSTATE, GDATA, GOUT, LAYERS, NEAR, NOT_STOPPED, TILE, KernelConfig
 from panotaichi.kernels.project import cull_factor, project_kernels
 from panotaichi.kernels.rasterize import cpu_schedule, raster_kernels
 from panotaichi.types import RenderOutput
@@ -42,10 +41,23 @@ def project_and_bin(cfg: KernelConfig, means, radius, opacity, vals, k4, width, 
     n_tiles = torch.empty(n, dtype=torch.int32, device=dev)
     counts, sched = chunk_counts(cfg, tiles_x * tiles_y, backend.info().threads, dev)
     if n:
-        project_kernels(cfg)[0](means, radius, opacity, vals, cull_factor(opacity), *k4, width,
-                                height, tiles_x, *sched, gdata, rect, n_tiles, counts)
-    tile_start, pairs = bin_pairs(cfg, rect, n_tiles, means, counts, sched, tiles_x * tiles_y,
-                                  tiles_x)
+        project_kernels(cfg)[0](
+            means,
+            radius,
+            opacity,
+            vals,
+            cull_factor(opacity),
+            *k4,
+            width,
+            height,
+            tiles_x,
+            *sched,
+            gdata,
+            rect,
+            n_tiles,
+            counts,
+        )
+    tile_start, pairs = bin_pairs(cfg, rect, n_tiles, means, counts, sched, tiles_x * tiles_y, tiles_x)
     if tile_start.numel() > 1 and int((tile_start[1:] - tile_start[:-1]).max()) >= NOT_STOPPED:
         raise ValueError(f"more than {int(NOT_STOPPED)} Gaussians in one tile")  # "last" is a float
     return gdata, rect, tile_start, pairs
@@ -67,24 +79,22 @@ def keep_tiles(tile_start, pairs, tiles):
 def _forward_job(cfg: KernelConfig, means, radius, opacity, vals, k4, width, height, tiles=None):
     """Stages 1-3; tiles (T,) bool or None (all). Returns (state (L,H,W,FSTATE), saved for
     backward)."""
-    gdata, rect, tile_start, pairs = project_and_bin(cfg, means, radius, opacity, vals, k4, width,
-                                                     height)
+    gdata, rect, tile_start, pairs = project_and_bin(cfg, means, radius, opacity, vals, k4, width, height)
     if tiles is not None:
         tile_start, pairs = keep_tiles(tile_start, pairs, tiles)
     # The records in pair order, (L,P,GDATA): the rasterizer then reads them one after another
     # (each CPU band and the backward walk a tile's list again) instead of one random
     # Gaussian id at a time.
     sorted_gdata = gdata.index_select(1, pairs.long())
-    state = torch.empty(radius.shape[0], height, width, FSTATE, dtype=means.dtype,
-                        device=means.device)
+    state = torch.empty(radius.shape[0], height, width, FSTATE, dtype=means.dtype, device=means.device)
     sched = cpu_schedule(cfg, tile_start.shape[0] - 1, backend.info().threads)
-    raster_kernels(cfg)[0](tile_start, sorted_gdata, width, height, -(-width // cfg.tile), *sched,
-                           state.view(-1, FSTATE))
+    raster_kernels(cfg)[0](
+        tile_start, sorted_gdata, width, height, -(-width // cfg.tile), *sched, state.view(-1, FSTATE)
+    )
     return state, (sorted_gdata, rect, tile_start, pairs, sched)
 
 
-def _backward_job(cfg: KernelConfig, means, radius, k4, width, height, saved, state, g_vals,
-                  g_depth, g_alpha):
+def _backward_job(cfg: KernelConfig, means, radius, k4, width, height, saved, state, g_vals, g_depth, g_alpha):
     """Stage 4 then the projection's backward. g_vals (L,H,W,3), g_depth (H,W) or None,
     g_alpha (L,H,W). Returns (g_means (N,3), g_radius (L,N), g_out (L,N,GOUT))."""
     sorted_gdata, rect, tile_start, pairs, sched = saved
@@ -93,11 +103,23 @@ def _backward_job(cfg: KernelConfig, means, radius, k4, width, height, saved, st
     bstate = torch.empty(scratch, BSTATE, dtype=means.dtype, device=means.device)
     if g_depth is None:
         g_depth = torch.zeros(1, 1, dtype=means.dtype, device=means.device)
-    g_out = torch.zeros(radius.shape[0], means.shape[0], GOUT, dtype=means.dtype,
-                        device=means.device)
-    raster_kernels(cfg)[1](tile_start, pairs, sorted_gdata, width, height, -(-width // cfg.tile),
-                           *sched, state.view(-1, FSTATE),
-                           g_vals, g_alpha, g_depth, rect, bstate, g_out)
+    g_out = torch.zeros(radius.shape[0], means.shape[0], GOUT, dtype=means.dtype, device=means.device)
+    raster_kernels(cfg)[1](
+        tile_start,
+        pairs,
+        sorted_gdata,
+        width,
+        height,
+        -(-width // cfg.tile),
+        *sched,
+        state.view(-1, FSTATE),
+        g_vals,
+        g_alpha,
+        g_depth,
+        rect,
+        bstate,
+        g_out,
+    )
     g_means = torch.zeros_like(means)
     g_radius = torch.zeros_like(radius)
     if means.shape[0]:
@@ -128,11 +150,11 @@ class _Render(torch.autograd.Function):
     in RenderOutput order."""
 
     @staticmethod
-    def forward(ctx, cfg, width, height, tiles, means, rgb, radius, opacity, sem, sem_radius,
-                sem_opacity, K):
+    def forward(ctx, cfg, width, height, tiles, means, rgb, radius, opacity, sem, sem_radius, sem_opacity, K):
         k4 = [float(x) for x in K.detach().cpu()[[0, 1, 0, 1], [0, 1, 2, 2]]]  # fx fy cx cy
-        layers = ([(rgb, radius, opacity)] if cfg.color else []) + \
-            ([(sem, sem_radius, sem_opacity)] if cfg.semantic else [])
+        layers = ([(rgb, radius, opacity)] if cfg.color else []) + (
+            [(sem, sem_radius, sem_opacity)] if cfg.semantic else []
+        )
         dt = means.dtype
 
         def stack(i):  # (L,...) detached, contiguous, in the kernels' dtype; a view for L = 1
@@ -141,11 +163,11 @@ class _Render(torch.autograd.Function):
 
         means_d = means.detach().contiguous()
         vals_l, radius_l, opac_l = stack(0), stack(1), stack(2)
-        state, saved = backend.launch(_forward_job, cfg, means_d, radius_l, opac_l, vals_l, k4,
-                                      width, height, tiles)
+        state, saved = backend.launch(_forward_job, cfg, means_d, radius_l, opac_l, vals_l, k4, width, height, tiles)
         ctx.cfg, ctx.k4, ctx.size, ctx.saved = cfg, k4, (width, height), saved
-        ctx.dtypes = [None if t is None else t.dtype
-                      for t in (means, rgb, radius, opacity, sem, sem_radius, sem_opacity, K)]
+        ctx.dtypes = [
+            None if t is None else t.dtype for t in (means, rgb, radius, opacity, sem, sem_radius, sem_opacity, K)
+        ]
         ctx.save_for_backward(means_d, radius_l, state)
         outs = []
         for l in range(len(layers)):
@@ -161,9 +183,18 @@ class _Render(torch.autograd.Function):
         grads = [g.to(means.dtype) for g in grads]
         g_depth = grads.pop(1) if cfg.color else None
         g_means, g_radius, g_out = backend.launch(
-            _backward_job, cfg, means, radius_l, ctx.k4, *ctx.size, ctx.saved, state,
-            torch.stack(grads[0::2]).contiguous(), g_depth if g_depth is None else
-            g_depth.contiguous(), torch.stack(grads[1::2]).contiguous())
+            _backward_job,
+            cfg,
+            means,
+            radius_l,
+            ctx.k4,
+            *ctx.size,
+            ctx.saved,
+            state,
+            torch.stack(grads[0::2]).contiguous(),
+            g_depth if g_depth is None else g_depth.contiguous(),
+            torch.stack(grads[1::2]).contiguous(),
+        )
         g_v, g_opac = g_out[..., 5:8], g_out[..., 4]
         res = [None] * 8  # means, rgb, radius, opacity, sem, sem_radius, sem_opacity, K
         res[0] = g_means
@@ -174,15 +205,13 @@ class _Render(torch.autograd.Function):
         need = ctx.needs_input_grad[4:]
         if need[7]:
             res[7] = _k_grad(means, radius_l, g_out)
-        res = [r.to(d) if (r is not None and n) else None
-               for r, d, n in zip(res, ctx.dtypes, need)]
+        res = [r.to(d) if (r is not None and n) else None for r, d, n in zip(res, ctx.dtypes, need)]
         return (None, None, None, None, *res)
 
 
 def _check(means_cam, per_gaussian: dict, K, width, height, tile) -> None:
     """ValueError/TypeError naming the argument whose shape or dtype does not fit."""
-    if not (isinstance(means_cam, torch.Tensor) and means_cam.dim() == 2
-            and means_cam.shape[1] == 3):
+    if not (isinstance(means_cam, torch.Tensor) and means_cam.dim() == 2 and means_cam.shape[1] == 3):
         got = getattr(means_cam, "shape", means_cam)
         raise ValueError(f"means_cam must be a (N,3) tensor, not {got}")
     if means_cam.dtype not in _DTYPES:
@@ -199,8 +228,11 @@ def _check(means_cam, per_gaussian: dict, K, width, height, tile) -> None:
     # tensor and one sync: a finite total proves every value finite, and only a non-finite one
     # (an inf or NaN, or an overflow) pays for the exact per-tensor test that names the culprit.
     # isfinite().all() on each was 0.3 ms per render call, 3% of a SLAM frame.
-    geometry = {name: per_gaussian[name][0] for name in ("radius", "opacity", "sem_radius",
-                                                         "sem_opacity") if per_gaussian[name][2]}
+    geometry = {
+        name: per_gaussian[name][0]
+        for name in ("radius", "opacity", "sem_radius", "sem_opacity")
+        if per_gaussian[name][2]
+    }
     geometry["means_cam"] = means_cam
     total = sum(t.detach().sum(dtype=torch.float64) for t in geometry.values())
     if not bool(torch.isfinite(total)):
@@ -218,9 +250,23 @@ def _check(means_cam, per_gaussian: dict, K, width, height, tile) -> None:
         raise ValueError(f"tile must be in 1..32, not {tile}")
 
 
-def render(means_cam, rgb, radius, opacity, sem, sem_radius, sem_opacity, K, width, height, *,
-           layers: str = "both", tile: int = TILE, pixel_threads: bool | None = None,
-           tiles: torch.Tensor | None = None) -> RenderOutput:
+def render(
+    means_cam,
+    rgb,
+    radius,
+    opacity,
+    sem,
+    sem_radius,
+    sem_opacity,
+    K,
+    width,
+    height,
+    *,
+    layers: str = "both",
+    tile: int = TILE,
+    pixel_threads: bool | None = None,
+    tiles: torch.Tensor | None = None,
+) -> RenderOutput:
     """Splat N Gaussians into a width x height image; differentiable in every float input.
 
     means_cam (N,3) camera-frame centres, OpenCV axes; rgb (N,3); radius (N,); opacity (N,);
@@ -236,10 +282,21 @@ def render(means_cam, rgb, radius, opacity, sem, sem_radius, sem_opacity, K, wid
     if layers not in LAYERS:
         raise ValueError(f"layers must be one of {LAYERS}, not {layers!r}")
     color, semantic = layers in ("both", "color"), layers in ("both", "semantic")
-    _check(means_cam, {"rgb": (rgb, 3, color), "radius": (radius, 0, color),
-                       "opacity": (opacity, 0, color), "sem": (sem, 3, semantic),
-                       "sem_radius": (sem_radius, 0, semantic),
-                       "sem_opacity": (sem_opacity, 0, semantic)}, K, width, height, tile)
+    _check(
+        means_cam,
+        {
+            "rgb": (rgb, 3, color),
+            "radius": (radius, 0, color),
+            "opacity": (opacity, 0, color),
+            "sem": (sem, 3, semantic),
+            "sem_radius": (sem_radius, 0, semantic),
+            "sem_opacity": (sem_opacity, 0, semantic),
+        },
+        K,
+        width,
+        height,
+        tile,
+    )
     if tiles is not None:
         shape = (-(-int(height) // int(tile)), -(-int(width) // int(tile)))
         if not isinstance(tiles, torch.Tensor) or tiles.dtype != torch.bool or tuple(tiles.shape) != shape:
@@ -247,13 +304,24 @@ def render(means_cam, rgb, radius, opacity, sem, sem_radius, sem_opacity, K, wid
         tiles = tiles.reshape(-1).to(means_cam.device)
     if pixel_threads is None:
         pixel_threads = backend.info().arch != "cpu"
-    need_app = any(t is not None and t.requires_grad
-                   for t, on in ((rgb, color), (opacity, color), (sem, semantic),
-                                 (sem_opacity, semantic)) if on)
-    cfg = KernelConfig(dtype=_DTYPES[means_cam.dtype], gpu=bool(pixel_threads), color=color,
-                       semantic=semantic, grad_appearance=need_app, tile=int(tile))
-    outs = list(_Render.apply(cfg, int(width), int(height), tiles, means_cam, rgb, radius, opacity, sem,
-                              sem_radius, sem_opacity, K))
+    need_app = any(
+        t is not None and t.requires_grad
+        for t, on in ((rgb, color), (opacity, color), (sem, semantic), (sem_opacity, semantic))
+        if on
+    )
+    cfg = KernelConfig(
+        dtype=_DTYPES[means_cam.dtype],
+        gpu=bool(pixel_threads),
+        color=color,
+        semantic=semantic,
+        grad_appearance=need_app,
+        tile=int(tile),
+    )
+    outs = list(
+        _Render.apply(
+            cfg, int(width), int(height), tiles, means_cam, rgb, radius, opacity, sem, sem_radius, sem_opacity, K
+        )
+    )
     c = outs[:3] if color else [None] * 3
     s = outs[-2:] if semantic else [None] * 2
     return RenderOutput(*c, *s)

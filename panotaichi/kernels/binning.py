@@ -35,15 +35,19 @@ def binning_kernels(dtype: str):
     larr1 = ti.types.ndarray(dtype=ti.i64, ndim=1)
 
     @ti.kernel
-    def tile_scatter(rect: ivec4,  # (N,)
-                     n_tiles: iarr1,  # (N,)
-                     means: v3arr1,  # (N,3) camera-frame centres: z gives the depth key
-                     tiles_x: ti.i32,
-                     n_chunks: ti.i32,
-                     iterations: ti.i32, chunk: ti.i32, threads: ti.i32,  # tasks.spread
-                     cursor: iarr1,  # in/out (C*T,): next slot of each chunk in each tile
-                     keys: karr1,  # out (P,) each pair's depth key, binned by tile
-                     ids: iarr1):  # out (P,) each pair's Gaussian id, binned by tile
+    def tile_scatter(
+        rect: ivec4,  # (N,)
+        n_tiles: iarr1,  # (N,)
+        means: v3arr1,  # (N,3) camera-frame centres: z gives the depth key
+        tiles_x: ti.i32,
+        n_chunks: ti.i32,
+        iterations: ti.i32,
+        chunk: ti.i32,
+        threads: ti.i32,  # tasks.spread
+        cursor: iarr1,  # in/out (C*T,): next slot of each chunk in each tile
+        keys: karr1,  # out (P,) each pair's depth key, binned by tile
+        ids: iarr1,
+    ):  # out (P,) each pair's Gaussian id, binned by tile
         n = rect.shape[0]
         n_tiles_total = cursor.shape[0] // n_chunks
         for it in range(iterations):  # one chunk per CPU task, interleaved (tasks.py)
@@ -62,12 +66,14 @@ def binning_kernels(dtype: str):
                             cursor[t] = q + 1
 
     @ti.kernel
-    def emit_keys(order: iarr1,  # (M,) visible Gaussians front to back
-                  offsets: iarr1,  # (M,) exclusive prefix sum of their tile counts
-                  rect: ivec4,  # (N,)
-                  tiles_x: ti.i32,
-                  keys: larr1,  # out (P,) tile * M + depth rank
-                  ids: iarr1):  # out (P,) Gaussian id
+    def emit_keys(
+        order: iarr1,  # (M,) visible Gaussians front to back
+        offsets: iarr1,  # (M,) exclusive prefix sum of their tile counts
+        rect: ivec4,  # (N,)
+        tiles_x: ti.i32,
+        keys: larr1,  # out (P,) tile * M + depth rank
+        ids: iarr1,
+    ):  # out (P,) Gaussian id
         m = order.shape[0]
         for j in range(m):
             g = order[j]
@@ -111,14 +117,20 @@ def chunk_counts(cfg: KernelConfig, n_tiles_total: int, threads: int, device):
     table counts (C*T,) int32 it fills (one entry on the GPU path, which does not use it) and
     the chunk schedule (C, iterations, chunk, threads) that it and tile_scatter run on."""
     n_chunks = 1 if cfg.gpu else BIN_CHUNKS
-    counts = torch.zeros(n_chunks * n_tiles_total if not cfg.gpu else 1, dtype=torch.int32,
-                         device=device)
+    counts = torch.zeros(n_chunks * n_tiles_total if not cfg.gpu else 1, dtype=torch.int32, device=device)
     return counts, (n_chunks, *spread(n_chunks, threads), threads)
 
 
-def bin_pairs(cfg: KernelConfig, rect: torch.Tensor, n_tiles: torch.Tensor, means: torch.Tensor,
-              counts: torch.Tensor, sched: tuple, n_tiles_total: int,
-              tiles_x: int) -> tuple[torch.Tensor, torch.Tensor]:
+def bin_pairs(
+    cfg: KernelConfig,
+    rect: torch.Tensor,
+    n_tiles: torch.Tensor,
+    means: torch.Tensor,
+    counts: torch.Tensor,
+    sched: tuple,
+    n_tiles_total: int,
+    tiles_x: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Sort the Gaussian-tile pairs; returns tile_start (T+1,) int32 and pairs (P,) int32.
 
     rect (N,4) int32 tile rectangles; n_tiles (N,) int32 tiles in each (0: culled); means (N,3)
@@ -144,6 +156,7 @@ def bin_pairs(cfg: KernelConfig, rect: torch.Tensor, n_tiles: torch.Tensor, mean
         keys = torch.empty(2 * n_pairs, dtype=key_dtype, device=dev)
         ids = torch.empty(2 * n_pairs, dtype=torch.int32, device=dev)
         tile_scatter(rect, n_tiles, means, tiles_x, *sched, cursor.view(-1), keys, ids)
-        tile_sort_kernel(key_dtype == torch.int64)(tile_start, *spread(n_tiles_total, threads),
-                                                    threads, keys, ids, pairs)
+        tile_sort_kernel(key_dtype == torch.int64)(
+            tile_start, *spread(n_tiles_total, threads), threads, keys, ids, pairs
+        )
     return tile_start, pairs

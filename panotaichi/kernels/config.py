@@ -63,4 +63,3 @@ class KernelConfig:
     semantic: bool = True
     grad_appearance: bool = True
     tile: int = TILE
-

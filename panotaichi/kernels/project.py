@@ -6,14 +6,12 @@ the centre (u, v, z); each has its own screen radius, opacity, values and exact 
 all packed into one record per layer and Gaussian for the rasterizer.
 """
 
-
 import functools
 
 import taichi as ti
 import torch
 
-from panotaichi.kernels.config import (ALPHA_MIN, CULL_MARGIN, CULL_PAD, GDATA, GOUT, LOG_255,
-                                       NEAR, KernelConfig)
+from panotaichi.kernels.config import ALPHA_MIN, CULL_MARGIN, CULL_PAD, GDATA, GOUT, LOG_255, NEAR, KernelConfig
 from panotaichi.kernels.tasks import chunk_range, task_of
 
 
@@ -49,9 +47,21 @@ def project_kernels(cfg: KernelConfig):
     tile = cfg.tile
 
     @ti.func
-    def project_one(i, means: ti.template(), radius: ti.template(), opacity: ti.template(),
-                    vals: ti.template(), cull: ti.template(), fx, fy, cx, cy, width, height,
-                    gdata: ti.template()):
+    def project_one(
+        i,
+        means: ti.template(),
+        radius: ti.template(),
+        opacity: ti.template(),
+        vals: ti.template(),
+        cull: ti.template(),
+        fx,
+        fy,
+        cx,
+        cy,
+        width,
+        height,
+        gdata: ti.template(),
+    ):
         """Writes Gaussian i's records; returns its tile rectangle (empty when culled)."""
         f = 0.5 * (fx + fy)
         m = means[i]
@@ -83,23 +93,31 @@ def project_kernels(cfg: KernelConfig):
         return ti.Vector([tx0, ty0, tx1, ty1])
 
     @ti.kernel
-    def forward(means: v3arr1,  # (N,3) camera-frame centres
-                radius: arr2,  # (L,N) world radii per layer
-                opacity: arr2,  # (L,N) opacities per layer
-                vals: v3arr2,  # (L,N,3) rgb / sem per layer
-                cull: arr2,  # (L,N) cull_factor(opacity)
-                fx: real, fy: real, cx: real, cy: real, width: ti.i32, height: ti.i32,
-                tiles_x: ti.i32,
-                n_chunks: ti.i32,  # CPU: BIN_CHUNKS
-                iterations: ti.i32, chunk: ti.i32, threads: ti.i32,  # CPU: tasks.spread
-                gdata: gvec,  # out (L,N) records u, v, z, r2d, cull, o, c0, c1, c2
-                rect: ivec4,  # out (N,4) tile rectangle tx0, ty0, tx1, ty1 (exclusive ends)
-                n_tiles: iarr1,  # out (N,) tiles in the rectangle (0: culled)
-                counts: iarr1):  # CPU: out (C*T,) zeroed, pairs per chunk and tile (binning.py)
+    def forward(
+        means: v3arr1,  # (N,3) camera-frame centres
+        radius: arr2,  # (L,N) world radii per layer
+        opacity: arr2,  # (L,N) opacities per layer
+        vals: v3arr2,  # (L,N,3) rgb / sem per layer
+        cull: arr2,  # (L,N) cull_factor(opacity)
+        fx: real,
+        fy: real,
+        cx: real,
+        cy: real,
+        width: ti.i32,
+        height: ti.i32,
+        tiles_x: ti.i32,
+        n_chunks: ti.i32,  # CPU: BIN_CHUNKS
+        iterations: ti.i32,
+        chunk: ti.i32,
+        threads: ti.i32,  # CPU: tasks.spread
+        gdata: gvec,  # out (L,N) records u, v, z, r2d, cull, o, c0, c1, c2
+        rect: ivec4,  # out (N,4) tile rectangle tx0, ty0, tx1, ty1 (exclusive ends)
+        n_tiles: iarr1,  # out (N,) tiles in the rectangle (0: culled)
+        counts: iarr1,
+    ):  # CPU: out (C*T,) zeroed, pairs per chunk and tile (binning.py)
         if ti.static(cfg.gpu):
             for i in range(means.shape[0]):
-                rc = project_one(i, means, radius, opacity, vals, cull, fx, fy, cx, cy, width,
-                                 height, gdata)
+                rc = project_one(i, means, radius, opacity, vals, cull, fx, fy, cx, cy, width, height, gdata)
                 rect[i] = rc
                 n_tiles[i] = (rc[2] - rc[0]) * (rc[3] - rc[1])
         else:
@@ -112,8 +130,7 @@ def project_kernels(cfg: KernelConfig):
                 c = task_of(it, chunk, threads)
                 lo, hi = chunk_range(c, n, n_chunks)
                 for i in range(lo, hi):
-                    rc = project_one(i, means, radius, opacity, vals, cull, fx, fy, cx, cy,
-                                     width, height, gdata)
+                    rc = project_one(i, means, radius, opacity, vals, cull, fx, fy, cx, cy, width, height, gdata)
                     rect[i] = rc
                     n_tiles[i] = (rc[2] - rc[0]) * (rc[3] - rc[1])
                     for ty in range(rc[1], rc[3]):
@@ -122,12 +139,15 @@ def project_kernels(cfg: KernelConfig):
                             counts[t] = counts[t] + 1  # chunk-private: no atomic needed
 
     @ti.kernel
-    def backward(means: v3arr1,  # (N,3)
-                 radius: arr2,  # (L,N)
-                 fx: real, fy: real,
-                 g_out: ovec,  # (L,N) screen-space grads du, dv, dz, dr2d, do, dc0, dc1, dc2
-                 g_means: v3arr1,  # out (N,3) zeroed
-                 g_radius: arr2):  # out (L,N) zeroed
+    def backward(
+        means: v3arr1,  # (N,3)
+        radius: arr2,  # (L,N)
+        fx: real,
+        fy: real,
+        g_out: ovec,  # (L,N) screen-space grads du, dv, dz, dr2d, do, dc0, dc1, dc2
+        g_means: v3arr1,  # out (N,3) zeroed
+        g_radius: arr2,
+    ):  # out (L,N) zeroed
         f = 0.5 * (fx + fy)
         for i in range(means.shape[0]):
             m = means[i]

@@ -26,8 +26,19 @@ import functools
 
 import taichi as ti
 
-from panotaichi.kernels.config import (ALPHA_MAX, ALPHA_MIN, BSTATE, FSTATE, GDATA, GOUT,
-                                       MIN_CPU_TASKS, NOT_STOPPED, RECUR_MIN_R, T_MIN, KernelConfig)
+from panotaichi.kernels.config import (
+    ALPHA_MAX,
+    ALPHA_MIN,
+    BSTATE,
+    FSTATE,
+    GDATA,
+    GOUT,
+    MIN_CPU_TASKS,
+    NOT_STOPPED,
+    RECUR_MIN_R,
+    T_MIN,
+    KernelConfig,
+)
 from panotaichi.kernels.project import real_type
 from panotaichi.kernels.tasks import spread, task_of
 
@@ -143,12 +154,18 @@ def raster_kernels(cfg: KernelConfig):
         return ti.Vector([0.0, gd[6], gd[7], gd[8], 1.0, gd[2], 0.0], dt=real)
 
     @ti.kernel
-    def forward(tile_start: iarr1,  # (T+1,) pair range of each tile
-                gdata: gvec,  # (L,P) records from project in pair order: by (tile, depth)
-                width: ti.i32, height: ti.i32, tiles_x: ti.i32,
-                rows: ti.i32,  # rows per CPU task (band_rows)
-                iterations: ti.i32, chunk: ti.i32, threads: ti.i32,  # tasks.spread
-                state: fvec):  # out (L*H*W,) flat
+    def forward(
+        tile_start: iarr1,  # (T+1,) pair range of each tile
+        gdata: gvec,  # (L,P) records from project in pair order: by (tile, depth)
+        width: ti.i32,
+        height: ti.i32,
+        tiles_x: ti.i32,
+        rows: ti.i32,  # rows per CPU task (band_rows)
+        iterations: ti.i32,
+        chunk: ti.i32,
+        threads: ti.i32,  # tasks.spread
+        state: fvec,
+    ):  # out (L*H*W,) flat
         if ti.static(not gpu):
             n_tasks = (tile_start.shape[0] - 1) * n_layers * ((tile + rows - 1) // rows)
             for it in range(iterations):  # tasks interleaved over the threads (tasks.py)
@@ -168,7 +185,8 @@ def raster_kernels(cfg: KernelConfig):
                             u, v, o = gd[0], gd[1], gd[5]
                             add = contrib(gd)
                             inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey, qy, m = _box(
-                                x0, x1, y0, y1, u, v, gd[4], gd[3])
+                                x0, x1, y0, y1, u, v, gd[4], gd[3]
+                            )
                             for py in range(ry0, ry1 + 1):
                                 ex, qx = ex0, qx0
                                 row = (lay * height + py) * width
@@ -200,8 +218,7 @@ def raster_kernels(cfg: KernelConfig):
                             gd = gdata[l, k]
                             if gd[4] > 0:
                                 inv = 0.5 / (gd[3] * gd[3])
-                                a = ti.min(ALPHA_MAX, gd[5] * ti.exp(
-                                    -((px - gd[0]) ** 2 + (py - gd[1]) ** 2) * inv))
+                                a = ti.min(ALPHA_MAX, gd[5] * ti.exp(-((px - gd[0]) ** 2 + (py - gd[1]) ** 2) * inv))
                                 if a >= ALPHA_MIN:
                                     tn = st[0] * (1.0 - a)
                                     if tn < T_MIN:
@@ -257,8 +274,17 @@ def raster_kernels(cfg: KernelConfig):
         return acc
 
     @ti.func
-    def pixel_bstate(state: ti.template(), g_vals: ti.template(), g_alpha: ti.template(),
-                     g_depth: ti.template(), l, py, px, height, width):
+    def pixel_bstate(
+        state: ti.template(),
+        g_vals: ti.template(),
+        g_alpha: ti.template(),
+        g_depth: ti.template(),
+        l,
+        py,
+        px,
+        height,
+        width,
+    ):
         """The backward state of a pixel: T final, suffix 0, its output grads, last. A pixel
         whose output grads are all zero gives every Gaussian a zero gradient, so its last is 0:
         no pair visits it (a loss on sampled pixels leaves most of them so)."""
@@ -275,19 +301,25 @@ def raster_kernels(cfg: KernelConfig):
         return ti.Vector([st[0], 0.0, gv[0], gv[1], gv[2], ga, gd, last], dt=real)
 
     @ti.kernel
-    def backward(tile_start: iarr1,  # (T+1,)
-                 pairs: iarr1,  # (P,) Gaussian ids sorted by (tile, depth)
-                 gdata: gvec,  # (L,P) records in pair order, as forward
-                 width: ti.i32, height: ti.i32, tiles_x: ti.i32,
-                 rows: ti.i32,  # rows per CPU task (band_rows)
-                 iterations: ti.i32, chunk: ti.i32, threads: ti.i32,  # tasks.spread
-                 state: fvec,  # (L*H*W,) flat, from forward
-                 g_vals: v3arr3,  # (L,H,W,3) dL/d rendered values
-                 g_alpha: arr3,  # (L,H,W) dL/d alpha
-                 g_depth: arr2,  # (H,W) dL/d depth (ignored without the colour layer)
-                 rect: ivec4,  # (N,4) tile rectangles from project
-                 bstate: bvec,  # scratch (L*H*W,) flat (CPU path)
-                 g_out: ovec):  # out (L,N) zeroed
+    def backward(
+        tile_start: iarr1,  # (T+1,)
+        pairs: iarr1,  # (P,) Gaussian ids sorted by (tile, depth)
+        gdata: gvec,  # (L,P) records in pair order, as forward
+        width: ti.i32,
+        height: ti.i32,
+        tiles_x: ti.i32,
+        rows: ti.i32,  # rows per CPU task (band_rows)
+        iterations: ti.i32,
+        chunk: ti.i32,
+        threads: ti.i32,  # tasks.spread
+        state: fvec,  # (L*H*W,) flat, from forward
+        g_vals: v3arr3,  # (L,H,W,3) dL/d rendered values
+        g_alpha: arr3,  # (L,H,W) dL/d alpha
+        g_depth: arr2,  # (H,W) dL/d depth (ignored without the colour layer)
+        rect: ivec4,  # (N,4) tile rectangles from project
+        bstate: bvec,  # scratch (L*H*W,) flat (CPU path)
+        g_out: ovec,
+    ):  # out (L,N) zeroed
         if ti.static(not gpu):
             n_tasks = (tile_start.shape[0] - 1) * n_layers * ((tile + rows - 1) // rows)
             for it in range(iterations):  # tasks interleaved over the threads (tasks.py)
@@ -310,7 +342,8 @@ def raster_kernels(cfg: KernelConfig):
                                 u, v, o = gd[0], gd[1], gd[5]
                                 acc = ti.Vector([0.0] * GOUT, dt=real)
                                 inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey, qy, m = _box(
-                                    x0, x1, y0, y1, u, v, gd[4], gd[3])
+                                    x0, x1, y0, y1, u, v, gd[4], gd[3]
+                                )
                                 for py in range(ry0, ry1 + 1):
                                     ex, qx = ex0, qx0
                                     row = (l * height + py) * width
@@ -320,9 +353,17 @@ def raster_kernels(cfg: KernelConfig):
                                         if a >= ALPHA_MIN:
                                             bs = bstate[row + px]
                                             if kl < bs[7]:
-                                                bs, acc = pair_grad(bs, gd, e, o * e, a, px - u,
-                                                                    py - v, acc,
-                                                                    ti.static(l == 0 and has_depth))
+                                                bs, acc = pair_grad(
+                                                    bs,
+                                                    gd,
+                                                    e,
+                                                    o * e,
+                                                    a,
+                                                    px - u,
+                                                    py - v,
+                                                    acc,
+                                                    ti.static(l == 0 and has_depth),
+                                                )
                                                 bstate[row + px] = bs
                                     ey, qy = ey * qy, qy * m
                                 acc = finish(acc, inv, gd[3])
@@ -352,8 +393,9 @@ def raster_kernels(cfg: KernelConfig):
                                 a = ti.min(ALPHA_MAX, gd[5] * e)
                                 if a >= ALPHA_MIN:
                                     acc = ti.Vector([0.0] * GOUT, dt=real)
-                                    bs, acc = pair_grad(bs, gd, e, gd[5] * e, a, dx, dy, acc,
-                                                        ti.static(l == 0 and has_depth))
+                                    bs, acc = pair_grad(
+                                        bs, gd, e, gd[5] * e, a, dx, dy, acc, ti.static(l == 0 and has_depth)
+                                    )
                                     g_out[l, g] += finish(acc, inv, gd[3])
 
     return forward, backward

@@ -38,8 +38,9 @@ def _alpha(d2: torch.Tensor, r2d: torch.Tensor, opacity: torch.Tensor) -> torch.
     return torch.where(a >= ALPHA_MIN, a, torch.zeros_like(a))
 
 
-def render_dense(means_cam, rgb, radius, opacity, sem, sem_radius, sem_opacity, K, width, height,
-                 layers: str = "both") -> RenderOutput:
+def render_dense(
+    means_cam, rgb, radius, opacity, sem, sem_radius, sem_opacity, K, width, height, layers: str = "both"
+) -> RenderOutput:
     """Render by dense evaluation; same signature and outputs as `panotaichi.kernels.render`.
 
     means_cam (N,3) camera-frame centres (OpenCV axes); rgb (N,3); radius (N,); opacity (N,);

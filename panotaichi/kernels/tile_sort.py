@@ -92,11 +92,15 @@ def tile_sort_kernel(key64: bool):
     karr1 = ti.types.ndarray(dtype=key_t, ndim=1)
 
     @ti.kernel
-    def tile_sort(tile_start: iarr1,  # (T+1,)
-                  iterations: ti.i32, chunk: ti.i32, threads: ti.i32,  # tasks.spread over tiles
-                  keys: karr1,  # (2P,) in: [0, P) depth keys binned by tile; [P, 2P) scratch
-                  ids: iarr1,  # (2P,) in: [0, P) the pairs' Gaussian ids; [P, 2P) scratch
-                  pairs: iarr1):  # out (P,) ids sorted by (tile, depth, id)
+    def tile_sort(
+        tile_start: iarr1,  # (T+1,)
+        iterations: ti.i32,
+        chunk: ti.i32,
+        threads: ti.i32,  # tasks.spread over tiles
+        keys: karr1,  # (2P,) in: [0, P) depth keys binned by tile; [P, 2P) scratch
+        ids: iarr1,  # (2P,) in: [0, P) the pairs' Gaussian ids; [P, 2P) scratch
+        pairs: iarr1,
+    ):  # out (P,) ids sorted by (tile, depth, id)
         n_tiles = tile_start.shape[0] - 1
         p = keys.shape[0] // 2
         mask = ti.cast(BUCKETS - 1, key_t)
@@ -112,8 +116,7 @@ def tile_sort_kernel(key64: bool):
                     kmin, kmax = _span(keys, start, end)
                     bits = _bits(kmax - kmin)
                     # MSD pass into the scratch half, on the span's top DIGIT bits.
-                    ends = _count_pass(keys, ids, 0, p, start, end, kmin,
-                                       ti.max(bits - DIGIT, 0), mask)
+                    ends = _count_pass(keys, ids, 0, p, start, end, kmin, ti.max(bits - DIGIT, 0), mask)
                     lo = start
                     for d in range(BUCKETS):
                         hi = ends[d]
@@ -121,8 +124,7 @@ def tile_sort_kernel(key64: bool):
                             bmin, bmax = _span(keys, p + lo, p + hi)
                             s = 1  # the half holding the bucket
                             for pss in range((_bits(bmax - bmin) + DIGIT - 1) // DIGIT):
-                                _count_pass(keys, ids, s * p, (1 - s) * p, lo, hi, bmin,
-                                            pss * DIGIT, mask)
+                                _count_pass(keys, ids, s * p, (1 - s) * p, lo, hi, bmin, pss * DIGIT, mask)
                                 s = 1 - s
                             if s == 0:
                                 for j in range(lo, hi):

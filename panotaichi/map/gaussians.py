@@ -60,8 +60,9 @@ class MapFullError(UserError):
 class GaussianMap:
     """Growable store of isotropic semantic Gaussians. Mutate only while holding `lock`."""
 
-    def __init__(self, max_gaussians: int = 4_000_000, device: str | torch.device = "cpu",
-                 initial_capacity: int = 1024):
+    def __init__(
+        self, max_gaussians: int = 4_000_000, device: str | torch.device = "cpu", initial_capacity: int = 1024
+    ):
         self.max_gaussians = int(max_gaussians)
         self.device = torch.device(device)
         self.lock = threading.RLock()
@@ -109,9 +110,16 @@ class GaussianMap:
         with self.lock, torch.no_grad():
             return MapSnapshot(*(t.detach().clone() for t in self.activated()))
 
-    def add(self, means: torch.Tensor, colors: torch.Tensor, radius: torch.Tensor,
-            opacity: float | torch.Tensor, sem: torch.Tensor | None = None,
-            sem_radius: torch.Tensor | None = None, sem_opacity: float | torch.Tensor | None = None) -> int:
+    def add(
+        self,
+        means: torch.Tensor,
+        colors: torch.Tensor,
+        radius: torch.Tensor,
+        opacity: float | torch.Tensor,
+        sem: torch.Tensor | None = None,
+        sem_radius: torch.Tensor | None = None,
+        sem_opacity: float | torch.Tensor | None = None,
+    ) -> int:
         """Append Gaussians from activated values: means (M,3), colors (M,3), radius (M,), opacity
         scalar or (M,); semantic values default to the optical ones (PanoSLAM's initialisation).
         Returns M. Raises MapFullError past `max_gaussians`."""
@@ -125,11 +133,17 @@ class GaussianMap:
         def column(v, fn):  # scalar or (M,) activated value -> (M,1) stored value
             return fn(torch.as_tensor(v, dtype=torch.float32, device=self.device)).expand(m).reshape(m, 1)
 
-        self.add_raw({
-            "means": means, "colors": colors, "sem": sem,
-            "log_radius": column(radius, torch.log), "opacity_logit": column(opacity, logit),
-            "sem_log_radius": column(sem_radius, torch.log), "sem_opacity_logit": column(sem_opacity, logit),
-        })
+        self.add_raw(
+            {
+                "means": means,
+                "colors": colors,
+                "sem": sem,
+                "log_radius": column(radius, torch.log),
+                "opacity_logit": column(opacity, logit),
+                "sem_log_radius": column(sem_radius, torch.log),
+                "sem_opacity_logit": column(sem_opacity, logit),
+            }
+        )
         return m
 
     def add_raw(self, rows: dict[str, torch.Tensor]) -> None:
@@ -139,7 +153,8 @@ class GaussianMap:
             if self.n + m > self.max_gaussians:
                 raise MapFullError(
                     f"the map would hold {self.n + m} Gaussians, over map.max_gaussians={self.max_gaussians}; "
-                    "raise it (--set map.max_gaussians=...) or subsample more (map.init_subsample)")
+                    "raise it (--set map.max_gaussians=...) or subsample more (map.init_subsample)"
+                )
             if self.n + m > self.capacity:
                 cap = self.capacity
                 while cap < self.n + m:
@@ -151,7 +166,7 @@ class GaussianMap:
                     self._buf[k] = nb
             with torch.no_grad():
                 for k, b in self._buf.items():
-                    b[self.n: self.n + m] = rows[k].detach().to(self.device, torch.float32).reshape(m, -1)
+                    b[self.n : self.n + m] = rows[k].detach().to(self.device, torch.float32).reshape(m, -1)
             self.n += m
             self._remake_params()
 
@@ -171,8 +186,10 @@ class GaussianMap:
     def state_dict(self) -> dict:
         """Stored values of the first n rows, one CPU tensor per field, plus the bound."""
         with self.lock:
-            return {"max_gaussians": self.max_gaussians,
-                    "fields": {k: b[: self.n].detach().cpu().clone() for k, b in self._buf.items()}}
+            return {
+                "max_gaussians": self.max_gaussians,
+                "fields": {k: b[: self.n].detach().cpu().clone() for k, b in self._buf.items()},
+            }
 
     def load_state_dict(self, d: dict) -> None:
         """Replace the whole map with a `state_dict()`."""

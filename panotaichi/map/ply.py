@@ -18,12 +18,41 @@ from panotaichi.errors import InputError
 from panotaichi.map.gaussians import GaussianMap
 
 SH_C0 = 0.28209479177387814
-_STANDARD = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity",
-             "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+_STANDARD = [
+    "x",
+    "y",
+    "z",
+    "f_dc_0",
+    "f_dc_1",
+    "f_dc_2",
+    "opacity",
+    "scale_0",
+    "scale_1",
+    "scale_2",
+    "rot_0",
+    "rot_1",
+    "rot_2",
+    "rot_3",
+]
 _SEMANTIC = ["sem_0", "sem_1", "sem_2", "sem_scale", "sem_opacity"]
-_NUMPY = {"float": "f4", "float32": "f4", "double": "f8", "float64": "f8", "uchar": "u1", "uint8": "u1",
-          "char": "i1", "int8": "i1", "ushort": "u2", "uint16": "u2", "short": "i2", "int16": "i2",
-          "uint": "u4", "uint32": "u4", "int": "i4", "int32": "i4"}
+_NUMPY = {
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
+    "uchar": "u1",
+    "uint8": "u1",
+    "char": "i1",
+    "int8": "i1",
+    "ushort": "u2",
+    "uint16": "u2",
+    "short": "i2",
+    "int16": "i2",
+    "uint": "u4",
+    "uint32": "u4",
+    "int": "i4",
+    "int32": "i4",
+}
 
 
 def save_ply(gmap: GaussianMap, path) -> None:
@@ -31,13 +60,19 @@ def save_ply(gmap: GaussianMap, path) -> None:
     d = gmap.state_dict()["fields"]
     n = d["means"].shape[0]
     cols = {
-        "x": d["means"][:, 0], "y": d["means"][:, 1], "z": d["means"][:, 2],
+        "x": d["means"][:, 0],
+        "y": d["means"][:, 1],
+        "z": d["means"][:, 2],
         **{f"f_dc_{i}": (d["colors"][:, i] - 0.5) / SH_C0 for i in range(3)},
         "opacity": d["opacity_logit"][:, 0],
         **{f"scale_{i}": d["log_radius"][:, 0] for i in range(3)},
-        "rot_0": torch.ones(n), "rot_1": torch.zeros(n), "rot_2": torch.zeros(n), "rot_3": torch.zeros(n),
+        "rot_0": torch.ones(n),
+        "rot_1": torch.zeros(n),
+        "rot_2": torch.zeros(n),
+        "rot_3": torch.zeros(n),
         **{f"sem_{i}": d["sem"][:, i] for i in range(3)},
-        "sem_scale": d["sem_log_radius"][:, 0], "sem_opacity": d["sem_opacity_logit"][:, 0],
+        "sem_scale": d["sem_log_radius"][:, 0],
+        "sem_opacity": d["sem_opacity_logit"][:, 0],
     }
     names = _STANDARD + _SEMANTIC
     table = np.empty(n, dtype=[(k, "<f4") for k in names])

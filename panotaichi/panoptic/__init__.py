@@ -5,5 +5,13 @@ from panotaichi.panoptic.inference import panoptic_inference, stuff_id
 from panotaichi.panoptic.lifter import LiftStats, PanopticLifter
 from panotaichi.panoptic.matching import LossWeights, MatchedLoss, matched_loss
 
-__all__ = ["LiftStats", "LossWeights", "MatchedLoss", "PanopticHead", "PanopticLifter", "matched_loss",
-           "panoptic_inference", "stuff_id"]
+__all__ = [
+    "LiftStats",
+    "LossWeights",
+    "MatchedLoss",
+    "PanopticHead",
+    "PanopticLifter",
+    "matched_loss",
+    "panoptic_inference",
+    "stuff_id",
+]

@@ -18,10 +18,13 @@ class PanopticHead(nn.Module):
         super().__init__()
         self.num_classes = int(num_classes)  # K; logit K is no-object
         self.decoder = nn.Sequential(  # Γ
-            nn.Linear(embed_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+            nn.Linear(embed_dim, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
             nn.Linear(hidden, hidden),
         )
-        self.regions = nn.Parameter(torch.randn(num_regions, hidden) / hidden ** 0.5)  # M (N,H)
+        self.regions = nn.Parameter(torch.randn(num_regions, hidden) / hidden**0.5)  # M (N,H)
         self.classifier = nn.Linear(hidden, num_classes + 1)  # C
 
     @property

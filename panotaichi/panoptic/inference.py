@@ -22,9 +22,15 @@ def stuff_id(num_regions: int, class_index: int) -> int:
     return num_regions + 1 + class_index
 
 
-def panoptic_inference(mask_logits: torch.Tensor, class_logits: torch.Tensor, class_ids: list[int],
-                       isthing: list[bool], confidence_threshold: float = 0.5,
-                       overlap_threshold: float = 0.8, valid: torch.Tensor | None = None):
+def panoptic_inference(
+    mask_logits: torch.Tensor,
+    class_logits: torch.Tensor,
+    class_ids: list[int],
+    isthing: list[bool],
+    confidence_threshold: float = 0.5,
+    overlap_threshold: float = 0.8,
+    valid: torch.Tensor | None = None,
+):
     """mask_logits (P,N); class_logits (N,K+1); class_ids[k] the category id of class index k;
     isthing[k]; valid (P,) bool pixels that may be labelled (e.g. rendered silhouette > 0.5).
     Returns ids (P,) int32 (0 = void) and {id: Segment}."""

@@ -101,10 +101,14 @@ class PanopticLifter:
         w = labels.ids.shape[1]
         tile = (pixels // w) // TILE * -(-w // TILE) + (pixels % w) // TILE
         dev = self.device
-        return _Target(np.asarray(pose, np.float64), torch.from_numpy(pixels).to(dev),
-                       torch.from_numpy(remap[seg[pixels]]).to(dev),
-                       torch.tensor(np.array(classes)[kept], dtype=torch.long, device=dev),
-                       torch.from_numpy(tile).to(dev), torch.from_numpy(np.unique(tile)).to(dev))
+        return _Target(
+            np.asarray(pose, np.float64),
+            torch.from_numpy(pixels).to(dev),
+            torch.from_numpy(remap[seg[pixels]]).to(dev),
+            torch.tensor(np.array(classes)[kept], dtype=torch.long, device=dev),
+            torch.from_numpy(tile).to(dev),
+            torch.from_numpy(np.unique(tile)).to(dev),
+        )
 
     def _semantic_optimizer(self) -> torch.optim.Adam:
         """Adam over the map's semantic leaves, rebuilt whenever the map re-made them (growth, pruning)."""
@@ -113,21 +117,26 @@ class PanopticLifter:
         if self._leaves is None or any(a is not b for a, b in zip(leaves, self._leaves)):
             pc = self.cfg.panoptic
             self._leaves = leaves
-            self._opt = torch.optim.Adam([
-                {"params": [leaves[0]], "lr": pc.lr_semantic},
-                {"params": [leaves[1]], "lr": pc.lr_sem_radius},
-                {"params": [leaves[2]], "lr": pc.lr_sem_opacity},
-            ])
+            self._opt = torch.optim.Adam(
+                [
+                    {"params": [leaves[0]], "lr": pc.lr_semantic},
+                    {"params": [leaves[1]], "lr": pc.lr_sem_radius},
+                    {"params": [leaves[2]], "lr": pc.lr_sem_opacity},
+                ]
+            )
         return self._opt
 
     def _render_semantic(self, pose: np.ndarray, tiles: torch.Tensor | None = None):
         """Semantic layer at c2w `pose` (only `tiles`, see `render`), differentiable in the semantic
         parameters only; caller holds the lock."""
         snap = self.gmap.activated()
-        snap = snap._replace(means=snap.means.detach(), colors=snap.colors.detach(),
-                             radius=snap.radius.detach(), opacity=snap.opacity.detach())
-        return render_snapshot(snap, world_to_camera(snap.means, pose), self.intrinsics, layers="semantic",
-                               tiles=tiles)
+        snap = snap._replace(
+            means=snap.means.detach(),
+            colors=snap.colors.detach(),
+            radius=snap.radius.detach(),
+            opacity=snap.opacity.detach(),
+        )
+        return render_snapshot(snap, world_to_camera(snap.means, pose), self.intrinsics, layers="semantic", tiles=tiles)
 
     def _sample(self, tgt: _Target) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(indices into tgt.pixels of the pixels a step scores, the tile mask to render or None).
@@ -136,14 +145,14 @@ class PanopticLifter:
         only those tiles are rendered: the render is most of a step's cost."""
         pc = self.cfg.panoptic
         if pc.sample_tiles >= 1.0:
-            return torch.randperm(len(tgt.pixels), generator=self.gen)[:pc.sample_pixels].to(self.device), None
+            return torch.randperm(len(tgt.pixels), generator=self.gen)[: pc.sample_pixels].to(self.device), None
         m = len(tgt.occupied)
-        chosen = tgt.occupied[torch.randperm(m, generator=self.gen)[:max(1, math.ceil(pc.sample_tiles * m))]]
+        chosen = tgt.occupied[torch.randperm(m, generator=self.gen)[: max(1, math.ceil(pc.sample_tiles * m))]]
         w, h = self.intrinsics.width, self.intrinsics.height
         mask = torch.zeros(-(-h // TILE), -(-w // TILE), dtype=torch.bool, device=self.device)
         mask.view(-1)[chosen] = True
         cand = mask.view(-1)[tgt.tile].nonzero()[:, 0]
-        pick = cand[torch.randperm(len(cand), generator=self.gen)[:pc.sample_pixels].to(self.device)]
+        pick = cand[torch.randperm(len(cand), generator=self.gen)[: pc.sample_pixels].to(self.device)]
         return pick, mask
 
     def _step(self, tgt: _Target):
@@ -197,8 +206,17 @@ class PanopticLifter:
             sums += [t.item() for t in (loss.total, loss.ce, loss.dice, loss.focal)]
             done += 1
         mean = sums / max(done, 1)
-        return LiftStats(float(mean[0]), done, time.perf_counter() - start, stl_s, len(targets),
-                         sum(len(t.classes) for t in targets), float(mean[1]), float(mean[2]), float(mean[3]))
+        return LiftStats(
+            float(mean[0]),
+            done,
+            time.perf_counter() - start,
+            stl_s,
+            len(targets),
+            sum(len(t.classes) for t in targets),
+            float(mean[1]),
+            float(mean[2]),
+            float(mean[3]),
+        )
 
     # -- inference ------------------------------------------------------------------------------
     def render_panoptic(self, pose: np.ndarray) -> tuple[np.ndarray, dict[int, Segment]]:
@@ -211,8 +229,15 @@ class PanopticLifter:
             out = self._render_semantic(pose)
             mask_logits, class_logits = self.head(out.semantic.reshape(-1, 3))
             valid = out.semantic_alpha.reshape(-1) > pc.silhouette_threshold
-            ids, segments = panoptic_inference(mask_logits, class_logits, self.class_ids, self.isthing,
-                                               pc.confidence_threshold, pc.overlap_threshold, valid)
+            ids, segments = panoptic_inference(
+                mask_logits,
+                class_logits,
+                self.class_ids,
+                self.isthing,
+                pc.confidence_threshold,
+                pc.overlap_threshold,
+                valid,
+            )
         return ids.reshape(h, w), segments
 
     # -- checkpoints ----------------------------------------------------------------------------

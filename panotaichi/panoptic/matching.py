@@ -61,7 +61,7 @@ def focal_cost(mask_logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor
     p = torch.sigmoid(mask_logits)
     sp_neg = F.softplus(-mask_logits)  # -log p
     pos = FOCAL_ALPHA * (1 - p) ** FOCAL_GAMMA * sp_neg
-    neg = (1 - FOCAL_ALPHA) * p ** FOCAL_GAMMA * (sp_neg + mask_logits)  # -log(1 - p) = softplus(x)
+    neg = (1 - FOCAL_ALPHA) * p**FOCAL_GAMMA * (sp_neg + mask_logits)  # -log(1 - p) = softplus(x)
     return ((pos - neg).T @ targets + neg.sum(0)[:, None]) / mask_logits.shape[0]
 
 
@@ -71,16 +71,24 @@ def _paired_dice(mask_logits: torch.Tensor, targets: torch.Tensor) -> torch.Tens
     return 1 - (2 * (p * targets).sum(0) + 1) / (p.sum(0) + targets.sum(0) + 1)
 
 
-def matched_loss(mask_logits: torch.Tensor, class_logits: torch.Tensor, targets: torch.Tensor,
-                 target_classes: torch.Tensor, w: LossWeights = LossWeights()) -> MatchedLoss:
+def matched_loss(
+    mask_logits: torch.Tensor,
+    class_logits: torch.Tensor,
+    targets: torch.Tensor,
+    target_classes: torch.Tensor,
+    w: LossWeights = LossWeights(),
+) -> MatchedLoss:
     """mask_logits (P,N) at P sampled pixels; class_logits (N,K+1); targets (P,G) {0,1} masks of
     the G target segments at those pixels; target_classes (G,) in [0,K). Returns the weighted loss
     and its terms (each already multiplied by its weight)."""
     n, k1 = class_logits.shape
     with torch.no_grad():
         prob = class_logits.softmax(-1)
-        cost = (w.ce * -prob[:, target_classes] + w.dice * dice_cost(mask_logits, targets)
-                + w.focal * focal_cost(mask_logits, targets))
+        cost = (
+            w.ce * -prob[:, target_classes]
+            + w.dice * dice_cost(mask_logits, targets)
+            + w.focal * focal_cost(mask_logits, targets)
+        )
         rows, cols = linear_sum_assignment(cost.cpu().numpy())
     rows_t = torch.as_tensor(rows, dtype=torch.long, device=class_logits.device)
     cols_t = torch.as_tensor(cols, dtype=torch.long, device=class_logits.device)

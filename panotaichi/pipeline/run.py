@@ -36,13 +36,29 @@ from panotaichi.io import open_scene
 from panotaichi.io.labels import PanopticWriter
 from panotaichi.map import save_ply
 from panotaichi.pipeline.checkpoint import save_checkpoint
-from panotaichi.pipeline.folder import (RRD, check_writable, clear_run, holds_a_run, low_on_space, make_run_dir,
-                                        resume_point, say)
+from panotaichi.pipeline.folder import (
+    RRD,
+    check_writable,
+    clear_run,
+    holds_a_run,
+    low_on_space,
+    make_run_dir,
+    resume_point,
+    say,
+)
 from panotaichi.pipeline.runner import Runner, StageError, parse_fail_at
 from panotaichi.io.scene_record import check_resume, scene_record, write_record
 from panotaichi.pipeline.signals import Terminated, shielded
-from panotaichi.pipeline.stages import (LiftingStage, MapClock, MappingStage, RecordingStage, SegmentationStage,
-                                       TrackingStage, Trajectory, to_numpy)
+from panotaichi.pipeline.stages import (
+    LiftingStage,
+    MapClock,
+    MappingStage,
+    RecordingStage,
+    SegmentationStage,
+    TrackingStage,
+    Trajectory,
+    to_numpy,
+)
 from panotaichi.record.mcap_writer import McapRecorder
 from panotaichi.record.parts import merge_parts, set_aside
 from panotaichi.record.readback import has_footer
@@ -76,8 +92,12 @@ def default_labeler(cfg: Config):
 def _slice_after(cfg: Config, done: int) -> Config:
     """The reader options that start after the first `done` frames of the sliced sequence."""
     r = cfg.reader
-    return replace(cfg, reader=replace(r, start=r.start + done * r.stride,
-                                       max_frames=max(r.max_frames - done, 0) if r.max_frames else 0))
+    return replace(
+        cfg,
+        reader=replace(
+            r, start=r.start + done * r.stride, max_frames=max(r.max_frames - done, 0) if r.max_frames else 0
+        ),
+    )
 
 
 def _offset_frames(scene, offset: int):
@@ -85,9 +105,19 @@ def _offset_frames(scene, offset: int):
         yield f.with_(index=f.index + offset) if offset else f
 
 
-def run(scene_dir: str | Path, cfg: Config, run_dir: str | Path, *, resume: bool = False, evaluate: bool = False,
-        core_factory=default_core, lifter_factory=default_lifter, labeler_factory=default_labeler,
-        progress: bool = True, force: bool = False) -> dict:
+def run(
+    scene_dir: str | Path,
+    cfg: Config,
+    run_dir: str | Path,
+    *,
+    resume: bool = False,
+    evaluate: bool = False,
+    core_factory=default_core,
+    lifter_factory=default_lifter,
+    labeler_factory=default_labeler,
+    progress: bool = True,
+    force: bool = False,
+) -> dict:
     """Run SLAM on the scene into run_dir; returns metrics.json's contents.
 
     Raises StageError when a stage fails and KeyboardInterrupt on Ctrl-C, after writing what
@@ -116,8 +146,9 @@ class _Start:
         if resume and force:
             raise UserError("--resume continues a run and --force starts it over: pass one of them", run_dir)
         if not resume and holds_a_run(run_dir) and not force:
-            raise UserError("holds a run already: pass --resume to continue it, --force to start it over, "
-                            "or another --out", run_dir)
+            raise UserError(
+                "holds a run already: pass --resume to continue it, --force to start it over, or another --out", run_dir
+            )
         return _Start(run_dir, cfg, force, resume_point(run_dir) if resume else None)
 
     @property
@@ -153,9 +184,18 @@ class _SceneFacts:
         full = open_scene(scene_dir, cfg.reader, pseudo_labels=reads_labels)
         categories = labeler.categories if segmenting else full.categories
         try:
-            return _SceneFacts(scene_dir, len(full), full.intrinsics, full.stored, categories, full.has_poses,
-                               full.has_pseudo_labels or segmenting, reads_labels,
-                               scene_record(full, scene_dir, categories), labeler)
+            return _SceneFacts(
+                scene_dir,
+                len(full),
+                full.intrinsics,
+                full.stored,
+                categories,
+                full.has_poses,
+                full.has_pseudo_labels or segmenting,
+                reads_labels,
+                scene_record(full, scene_dir, categories),
+                labeler,
+            )
         finally:
             full.close()
 
@@ -188,8 +228,10 @@ def _make_lifter(cfg: Config, facts: _SceneFacts, core, lifter_factory):
     if not cfg.panoptic.enabled:
         return None, "panoptic lifting is off (--no-panoptic)"
     if not facts.has_labels:
-        return None, (f"the scene has no pseudo-labels ({Path(facts.scene_dir) / 'panoptic_pred'}/); "
-                      f"--segment yolov5s-seg (or `panotaichi label`) makes them")
+        return None, (
+            f"the scene has no pseudo-labels ({Path(facts.scene_dir) / 'panoptic_pred'}/); "
+            f"--segment yolov5s-seg (or `panotaichi label`) makes them"
+        )
     return lifter_factory(cfg, facts.intrinsics, facts.categories, core.gmap)
 
 
@@ -230,13 +272,26 @@ class RunContext:
         write_record(run_dir, facts.record)
         if ck is not None:
             set_aside(run_dir, start.offset, ck["recording_id"])
-        recorder = RerunRecorder(run_dir / RRD, facts.intrinsics, facts.categories, cfg.record,
-                                 recording_id=ck["recording_id"] if ck else None, has_gt=facts.has_gt)
+        recorder = RerunRecorder(
+            run_dir / RRD,
+            facts.intrinsics,
+            facts.categories,
+            cfg.record,
+            recording_id=ck["recording_id"] if ck else None,
+            has_gt=facts.has_gt,
+        )
         trajectory = Trajectory(run_dir / "trajectory.txt", start.rows)
         recorder.restore_trajectory(trajectory.positions())
         mcap = McapRecorder(cfg.record.mcap, facts.intrinsics) if cfg.record.mcap else None
-        bar = tqdm(total=facts.total, initial=start.offset, desc="stream", unit="frame", file=sys.stderr,
-                   disable=not progress, dynamic_ncols=True)
+        bar = tqdm(
+            total=facts.total,
+            initial=start.offset,
+            desc="stream",
+            unit="frame",
+            file=sys.stderr,
+            disable=not progress,
+            dynamic_ncols=True,
+        )
         record = RecordingStage(core, lifter, trajectory, recorder, mcap, cfg.record, bar)
         ctx = RunContext(start, facts, core, lifter, why, recorder, trajectory, mcap, bar, record, [], None, progress)
         ctx.stages = ctx._stages(facts.labeler)
@@ -246,8 +301,12 @@ class RunContext:
         cfg = self.start.cfg
         # Sequential runs map frame t before tracking t+1 anyway; threaded ones wait only without overlap.
         clock = MapClock(self.stop) if not (cfg.pipeline.overlap or cfg.pipeline.sequential) else None
-        stages = [TrackingStage(self.core, clock), MappingStage(self.core, clock),
-                  LiftingStage(self.lifter, cfg.pipeline.shed_lifting, cfg.pipeline.shed_max_run), self.record]
+        stages = [
+            TrackingStage(self.core, clock),
+            MappingStage(self.core, clock),
+            LiftingStage(self.lifter, cfg.pipeline.shed_lifting, cfg.pipeline.shed_max_run),
+            self.record,
+        ]
         if labeler is not None and self.lifter is not None:
             from panotaichi.segment.output import label_writer
 
@@ -263,8 +322,9 @@ class RunContext:
 
     def checkpoint(self) -> None:
         self.recorder.flush()
-        save_checkpoint(self.start.run_dir, self.core, self.lifter, self.trajectory.rows,
-                        self.recorder.recording_id, self.skipped())
+        save_checkpoint(
+            self.start.run_dir, self.core, self.lifter, self.trajectory.rows, self.recorder.recording_id, self.skipped()
+        )
 
     def _due(self, f) -> bool:
         every = max(self.start.cfg.pipeline.checkpoint_every, 0)
@@ -279,20 +339,29 @@ class RunContext:
         cfg, offset = self.start.cfg, self.start.offset
         if offset >= self.facts.total:
             return
-        self.scene = open_scene(self.facts.scene_dir, _slice_after(cfg, offset).reader,
-                                pseudo_labels=self.facts.reads_labels)
+        self.scene = open_scene(
+            self.facts.scene_dir, _slice_after(cfg, offset).reader, pseudo_labels=self.facts.reads_labels
+        )
         self.scene.keep_stored_color = self.labels_out is not None
-        Runner(_offset_frames(self.scene, offset), self.stages, sequential=cfg.pipeline.sequential,
-               queue_size=cfg.pipeline.queue_size, barrier=self._barrier,
-               on_barrier=lambda f: self.checkpoint() if self._due(f) else None,
-               fail_at=parse_fail_at(cfg.pipeline.fail_at), stop=self.stop).run()
+        Runner(
+            _offset_frames(self.scene, offset),
+            self.stages,
+            sequential=cfg.pipeline.sequential,
+            queue_size=cfg.pipeline.queue_size,
+            barrier=self._barrier,
+            on_barrier=lambda f: self.checkpoint() if self._due(f) else None,
+            fail_at=parse_fail_at(cfg.pipeline.fail_at),
+            stop=self.stop,
+        ).run()
 
     def stream(self, evaluate: bool) -> dict:
         """Run the stages over the rest of the scene, then `finish`; returns metrics.json's contents."""
         offset, why = self.start.offset, self.why
         status, t0 = "complete", time.perf_counter()
-        self.recorder.event(f"run {'resumed at frame ' + str(offset) if offset else 'started'}: "
-                            f"{self.facts.scene_dir}{' (' + why + ')' if why else ''}")
+        self.recorder.event(
+            f"run {'resumed at frame ' + str(offset) if offset else 'started'}: "
+            f"{self.facts.scene_dir}{' (' + why + ')' if why else ''}"
+        )
         try:
             self._run_stages()
         except StageError as e:
@@ -301,8 +370,7 @@ class RunContext:
             raise
         except KeyboardInterrupt as e:
             status = "interrupted"
-            self.recorder.event(f"interrupted ({e.signal_name if isinstance(e, Terminated) else 'Ctrl-C'})",
-                                "warning")
+            self.recorder.event(f"interrupted ({e.signal_name if isinstance(e, Terminated) else 'Ctrl-C'})", "warning")
             raise
         except BaseException as e:  # e.g. the scene became unreadable before the stages started
             status = "failed"
@@ -310,16 +378,20 @@ class RunContext:
             raise
         finally:
             self._close_labels()
-            outcome = _Outcome(status, time.perf_counter() - t0, offset, self.skipped(),
-                               evaluate and status == "complete")
+            outcome = _Outcome(
+                status, time.perf_counter() - t0, offset, self.skipped(), evaluate and status == "complete"
+            )
             with shielded():
                 metrics = self.finish(outcome)
             if self.scene is not None:
                 self.scene.close()
         if metrics.get("write_failures"):
             full = "the disk is full: " if metrics["disk_full"] else ""
-            raise OutputError(f"{full}could not write {', '.join(metrics['write_failures'])}; the run folder is "
-                              f"incomplete (free some space, then --resume {self.start.run_dir})", self.start.run_dir)
+            raise OutputError(
+                f"{full}could not write {', '.join(metrics['write_failures'])}; the run folder is "
+                f"incomplete (free some space, then --resume {self.start.run_dir})",
+                self.start.run_dir,
+            )
         return metrics
 
     def _close_labels(self) -> None:
@@ -340,19 +412,27 @@ class RunContext:
         if rows:
             out.attempt("map.ply", lambda: save_ply(self.core.gmap, run_dir / "map.ply"))
         if outcome.status == "complete" and rows:
-            out.attempt("the final renders", lambda: _final_outputs(run_dir, cfg, self.core, self.lifter,
-                                                                   self.trajectory, self.facts.categories,
-                                                                   self.progress))
+            out.attempt(
+                "the final renders",
+                lambda: _final_outputs(
+                    run_dir, cfg, self.core, self.lifter, self.trajectory, self.facts.categories, self.progress
+                ),
+            )
         metrics = self._metrics(outcome)
         if outcome.evaluate:
+
             def score():
                 from panotaichi.eval.report import evaluate_run, json_ready
 
-                metrics["eval"] = json_ready(evaluate_run(run_dir, self.facts.scene_dir, cfg.reader, cfg.eval,
-                                                          progress=self.progress))
+                metrics["eval"] = json_ready(
+                    evaluate_run(run_dir, self.facts.scene_dir, cfg.reader, cfg.eval, progress=self.progress)
+                )
+
             out.attempt("the evaluation", score)
-        out.attempt("metrics.json", lambda: write_bytes(run_dir / "metrics.json",
-                                                        (json.dumps(metrics, indent=2) + "\n").encode()))
+        out.attempt(
+            "metrics.json",
+            lambda: write_bytes(run_dir / "metrics.json", (json.dumps(metrics, indent=2) + "\n").encode()),
+        )
         self._close_recordings(outcome.status, metrics, out)
         if out.failed:
             metrics["write_failures"] = out.failed
@@ -428,8 +508,9 @@ def _final_outputs(run_dir, cfg, core, lifter, trajectory, categories, progress)
     every = max(cfg.eval.eval_every, 1)
     picks = [r for r in trajectory.rows if r[0] % every == 0]
     writer = PanopticWriter(run_dir / "panoptic", categories, flush_every=25) if lifter is not None else None
-    for index, name, _, pose in tqdm(picks, desc="final renders", unit="frame", file=sys.stderr,
-                                     disable=not progress, leave=False):
+    for index, name, _, pose in tqdm(
+        picks, desc="final renders", unit="frame", file=sys.stderr, disable=not progress, leave=False
+    ):
         out = core.render(pose, layers="color")
         write_render(run_dir, name, np.clip(to_numpy(out.color), 0, 1), to_numpy(out.depth))
         if writer is not None:

@@ -8,8 +8,9 @@ barrier behave identically; only the scheduling differs.
 
 Load shedding: a stage with `sheds = True` and a `skip(frame)` method, in threaded mode, skips
 the frames that newer ones wait behind and processes the newest (the last frame always gets
-processed), skipping at most `max_skips` frames in a row when the stage sets it (0: no bound). The lifting stage does this: on the CPU every stage shares the same cores, so the
-pipeline only outruns `--sequential` by doing less of the slowest, least urgent work.
+processed), skipping at most `max_skips` frames in a row when the stage sets it (0: no bound).
+The lifting stage does this: on the CPU every stage shares the same cores, so the pipeline only
+outruns `--sequential` by doing less of the slowest, least urgent work.
 
 Barrier: after an item for which `barrier(item)` is true, the source emits nothing more until
 every stage has finished that item, then calls `on_barrier(item)` (a checkpoint sees a pipeline
@@ -68,10 +69,18 @@ def parse_fail_at(spec: str) -> tuple[str, int] | None:
 
 
 class Runner:
-    def __init__(self, source: Iterable[Frame], stages: list[Stage], *, sequential: bool = False,
-                 queue_size: int = 2, barrier: Callable[[Frame], bool] | None = None,
-                 on_barrier: Callable[[Frame], None] | None = None, fail_at: tuple[str, int] | None = None,
-                 stop: threading.Event | None = None):
+    def __init__(
+        self,
+        source: Iterable[Frame],
+        stages: list[Stage],
+        *,
+        sequential: bool = False,
+        queue_size: int = 2,
+        barrier: Callable[[Frame], bool] | None = None,
+        on_barrier: Callable[[Frame], None] | None = None,
+        fail_at: tuple[str, int] | None = None,
+        stop: threading.Event | None = None,
+    ):
         self.source = source
         self.stages = stages
         self.sequential = sequential
@@ -243,8 +252,9 @@ class Runner:
             threads = [threading.Thread(target=self._source_loop, args=(qs[0],), name="reader", daemon=True)]
             for i, st in enumerate(self.stages):
                 outq = qs[i + 1] if i + 1 < len(self.stages) else None
-                threads.append(threading.Thread(target=self._stage_loop, args=(i, qs[i], outq),
-                                                name=st.name, daemon=True))
+                threads.append(
+                    threading.Thread(target=self._stage_loop, args=(i, qs[i], outq), name=st.name, daemon=True)
+                )
         for t in threads:
             t.start()
         interrupted: KeyboardInterrupt | None = None

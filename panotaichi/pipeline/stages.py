@@ -172,8 +172,16 @@ class RecordingStage:
 
     name = "recording"
 
-    def __init__(self, core, lifter, trajectory: Trajectory, recorder: RerunRecorder | None,
-                 mcap=None, cfg: RecordConfig = RecordConfig(), progress=None):
+    def __init__(
+        self,
+        core,
+        lifter,
+        trajectory: Trajectory,
+        recorder: RerunRecorder | None,
+        mcap=None,
+        cfg: RecordConfig = RecordConfig(),
+        progress=None,
+    ):
         self.core = core
         self.lifter = lifter
         self.trajectory = trajectory
@@ -230,11 +238,22 @@ class RecordingStage:
             step = max(1, -(-len(snap.means) // self.map_points_max))  # every step-th, at most the cap
             points = (to_numpy(snap.means[::step]), to_numpy(snap.colors[::step]))
         if self.recorder is not None:
-            self.recorder.log_frame(FrameLog(
-                index=frame.index, color=frame.color, depth=frame.depth, pose=pose, render_color=color,
-                render_depth=depth, panoptic=panoptic, pseudo_labels=frame.pseudo_labels,
-                pose_gt=frame.pose_gt, scalars=scalars, events=events,
-                map_points=points))
+            self.recorder.log_frame(
+                FrameLog(
+                    index=frame.index,
+                    color=frame.color,
+                    depth=frame.depth,
+                    pose=pose,
+                    render_color=color,
+                    render_depth=depth,
+                    panoptic=panoptic,
+                    pseudo_labels=frame.pseudo_labels,
+                    pose_gt=frame.pose_gt,
+                    scalars=scalars,
+                    events=events,
+                    map_points=points,
+                )
+            )
         if self.mcap is not None:
             self.mcap.write_frame(frame.timestamp, frame.color, frame.depth, pose, color)
         self.trajectory.append(frame, pose)  # last: a frame in trajectory.txt is in the recording too

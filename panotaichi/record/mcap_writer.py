@@ -42,8 +42,14 @@ class McapRecorder:
         self.K = intrinsics
         self._closed = False
 
-    def write_frame(self, timestamp: float, color: np.ndarray, depth: np.ndarray, pose: np.ndarray,
-                    render_color: np.ndarray | None = None) -> None:
+    def write_frame(
+        self,
+        timestamp: float,
+        color: np.ndarray,
+        depth: np.ndarray,
+        pose: np.ndarray,
+        render_color: np.ndarray | None = None,
+    ) -> None:
         """color (H,W,3) uint8, depth (H,W) float32 metres, pose (4,4) camera-to-world,
         render_color (H,W,3) float in [0,1] or None."""
         ns = int(round(float(timestamp) * 1e9))
@@ -53,9 +59,20 @@ class McapRecorder:
 
         def raw(topic: str, img: np.ndarray, encoding: str) -> None:
             img = np.ascontiguousarray(img)
-            w.write_message(topic, RawImage(timestamp=stamp, frame_id="camera", width=W, height=H,
-                                            encoding=encoding, step=img.strides[0], data=img.tobytes()),
-                            log_time=ns, publish_time=ns)
+            w.write_message(
+                topic,
+                RawImage(
+                    timestamp=stamp,
+                    frame_id="camera",
+                    width=W,
+                    height=H,
+                    encoding=encoding,
+                    step=img.strides[0],
+                    data=img.tobytes(),
+                ),
+                log_time=ns,
+                publish_time=ns,
+            )
 
         raw("/camera/color", color.astype(np.uint8), "rgb8")
         raw("/camera/depth", depth.astype(np.float32), "32FC1")
@@ -63,19 +80,40 @@ class McapRecorder:
             raw("/camera/render", (np.clip(render_color, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8), "rgb8")
         K = self.K
         P = [K.fx, 0.0, K.cx, 0.0, 0.0, K.fy, K.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
-        w.write_message("/camera/calibration", CameraCalibration(
-            timestamp=stamp, frame_id="camera", width=K.width, height=K.height, distortion_model="plumb_bob",
-            D=[0.0] * 5, K=K.K.reshape(-1).tolist(), R=np.eye(3).reshape(-1).tolist(), P=P),
-            log_time=ns, publish_time=ns)
+        w.write_message(
+            "/camera/calibration",
+            CameraCalibration(
+                timestamp=stamp,
+                frame_id="camera",
+                width=K.width,
+                height=K.height,
+                distortion_model="plumb_bob",
+                D=[0.0] * 5,
+                K=K.K.reshape(-1).tolist(),
+                R=np.eye(3).reshape(-1).tolist(),
+                P=P,
+            ),
+            log_time=ns,
+            publish_time=ns,
+        )
         q = rotmat_to_quat(pose[:3, :3])
         t = pose[:3, 3]
         quat = Quaternion(x=q[0], y=q[1], z=q[2], w=q[3])
         vec = Vector3(x=t[0], y=t[1], z=t[2])
-        w.write_message("/camera/pose", PoseInFrame(timestamp=stamp, frame_id="world",
-                                                    pose=Pose(position=vec, orientation=quat)),
-                        log_time=ns, publish_time=ns)
-        w.write_message("/tf", FrameTransform(timestamp=stamp, parent_frame_id="world", child_frame_id="camera",
-                                              translation=vec, rotation=quat), log_time=ns, publish_time=ns)
+        w.write_message(
+            "/camera/pose",
+            PoseInFrame(timestamp=stamp, frame_id="world", pose=Pose(position=vec, orientation=quat)),
+            log_time=ns,
+            publish_time=ns,
+        )
+        w.write_message(
+            "/tf",
+            FrameTransform(
+                timestamp=stamp, parent_frame_id="world", child_frame_id="camera", translation=vec, rotation=quat
+            ),
+            log_time=ns,
+            publish_time=ns,
+        )
 
     def close(self) -> None:
         """Write the summary and footer; safe to call twice."""

@@ -26,8 +26,9 @@ FRAME = "frame"  # the recorder's sequence timeline
 
 def _readable_copy(src: Path, dst: Path) -> None:
     """What of `src` decodes, as a finished .rrd (a killed writer leaves a cut last message)."""
-    p = subprocess.run([*rerun_cli(), "rrd", "filter", "--continue-on-error", str(src), "-o", str(dst)],
-                       capture_output=True, text=True)
+    p = subprocess.run(
+        [*rerun_cli(), "rrd", "filter", "--continue-on-error", str(src), "-o", str(dst)], capture_output=True, text=True
+    )
     if p.returncode != 0 or not dst.is_file():
         raise OSError(f"{src}: could not be read back ({p.stderr.strip()[-200:]})")
 
@@ -78,11 +79,16 @@ def merge_parts(run_dir: Path) -> str | None:
     if not parts:
         return None
     merged = run_dir / "recording.merged.rrd"
-    p = subprocess.run([*rerun_cli(), "rrd", "merge", *map(str, parts), str(run_dir / RRD), "-o", str(merged)],
-                       capture_output=True, text=True)
+    p = subprocess.run(
+        [*rerun_cli(), "rrd", "merge", *map(str, parts), str(run_dir / RRD), "-o", str(merged)],
+        capture_output=True,
+        text=True,
+    )
     if p.returncode != 0 or not merged.is_file():
-        return (f"could not merge the resumed recording parts ({p.stderr.strip()[-200:]}); "
-                f"open them together: rerun {run_dir}/recording*.rrd")
+        return (
+            f"could not merge the resumed recording parts ({p.stderr.strip()[-200:]}); "
+            f"open them together: rerun {run_dir}/recording*.rrd"
+        )
     os.replace(merged, run_dir / RRD)
     for part in parts:
         part.unlink()

@@ -24,7 +24,8 @@ class RrdContents:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self.rows: dict[str, dict[str, dict[int | None, list]]] = defaultdict(
-            lambda: defaultdict(lambda: defaultdict(list)))
+            lambda: defaultdict(lambda: defaultdict(list))
+        )
         reader = RrdReader(self.path)
         self.blueprints = len(reader.blueprints())  # the default layout travels in the file
         for chunk in reader.stream():

@@ -34,8 +34,12 @@ from panotaichi.types import Category, Intrinsics, PanopticLabels, Segment
 APP_ID = "panotaichi"
 CAM = "world/camera"
 IMG = "world/camera/image"
-LEVELS = {"info": rr.TextLogLevel.INFO, "warning": rr.TextLogLevel.WARN, "error": rr.TextLogLevel.ERROR,
-          "debug": rr.TextLogLevel.DEBUG}
+LEVELS = {
+    "info": rr.TextLogLevel.INFO,
+    "warning": rr.TextLogLevel.WARN,
+    "error": rr.TextLogLevel.ERROR,
+    "debug": rr.TextLogLevel.DEBUG,
+}
 
 
 @dataclass
@@ -119,8 +123,15 @@ class RerunRecorder:
     recording_id: keep the same id across a resumed run so the viewer merges the parts.
     """
 
-    def __init__(self, path: str | Path, intrinsics: Intrinsics, categories: dict[int, Category] | None,
-                 cfg: RecordConfig, recording_id: str | None = None, has_gt: bool = False):
+    def __init__(
+        self,
+        path: str | Path,
+        intrinsics: Intrinsics,
+        categories: dict[int, Category] | None,
+        cfg: RecordConfig,
+        recording_id: str | None = None,
+        has_gt: bool = False,
+    ):
         self.path = Path(path)
         self.cfg = cfg
         self.rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
@@ -146,11 +157,20 @@ class RerunRecorder:
     def _static(self, K: Intrinsics, categories: dict[int, Category] | None) -> None:
         rr_log = self.rec.log
         rr_log("world", rr.ViewCoordinates.RDF, static=True)
-        rr_log(IMG, rr.Pinhole(image_from_camera=K.K, resolution=[K.width, K.height],
-                               camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.3), static=True)
+        rr_log(
+            IMG,
+            rr.Pinhole(
+                image_from_camera=K.K,
+                resolution=[K.width, K.height],
+                camera_xyz=rr.ViewCoordinates.RDF,
+                image_plane_distance=0.3,
+            ),
+            static=True,
+        )
         if categories:
-            ctx = rr.AnnotationContext([rr.AnnotationInfo(id=c.id, label=c.name, color=tuple(c.color))
-                                        for c in categories.values()])
+            ctx = rr.AnnotationContext(
+                [rr.AnnotationInfo(id=c.id, label=c.name, color=tuple(c.color)) for c in categories.values()]
+            )
             rr_log(f"{IMG}/input/semantic", ctx, static=True)
             rr_log(f"{IMG}/render/semantic", ctx, static=True)
             rr_log(f"{IMG}/render/instance", _instance_context(), static=True)
@@ -177,8 +197,9 @@ class RerunRecorder:
         self._image(f"{IMG}/input/rgb", f.color)
         self._depth(f"{IMG}/input/depth", f.depth)
         if f.pseudo_labels is not None:
-            rec.log(f"{IMG}/input/semantic", rr.SegmentationImage(
-                _semantic(f.pseudo_labels.ids, f.pseudo_labels.segments)))
+            rec.log(
+                f"{IMG}/input/semantic", rr.SegmentationImage(_semantic(f.pseudo_labels.ids, f.pseudo_labels.segments))
+            )
             rec.log(f"{IMG}/input/instance", rr.SegmentationImage(_instance(f.pseudo_labels.ids)))
         if f.render_color is not None:
             rgb = (np.clip(f.render_color, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
@@ -248,5 +269,7 @@ class RerunRecorder:
         threading.Thread(target=disconnect, name="rrd-disconnect", daemon=True).start()
         if not done.wait(DISCONNECT_TIMEOUT_S):
             STUCK.set()
-            self.warning = f"the recording's file sink did not finish within {DISCONNECT_TIMEOUT_S:g} s " \
-                           f"(a write to {self.path} failed)"
+            self.warning = (
+                f"the recording's file sink did not finish within {DISCONNECT_TIMEOUT_S:g} s "
+                f"(a write to {self.path} failed)"
+            )

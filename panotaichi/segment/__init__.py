@@ -11,5 +11,14 @@ from panotaichi.segment.base import Detection, Segmenter, check_labels, paint
 from panotaichi.segment.labeler import FrameLabeler, FrameLabels
 from panotaichi.segment.registry import BUILTIN, make_segmenter, stuff_enabled
 
-__all__ = ["BUILTIN", "Detection", "FrameLabeler", "FrameLabels", "Segmenter", "check_labels", "make_segmenter",
-           "paint", "stuff_enabled"]
+__all__ = [
+    "BUILTIN",
+    "Detection",
+    "FrameLabeler",
+    "FrameLabels",
+    "Segmenter",
+    "check_labels",
+    "make_segmenter",
+    "paint",
+    "stuff_enabled",
+]

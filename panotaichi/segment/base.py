@@ -49,8 +49,9 @@ def thing_categories(names: Iterable[str], first_id: int = 1) -> dict[int, Categ
     return {i: Category(i, str(n), True, category_color(i)) for i, n in enumerate(names, start=first_id)}
 
 
-def paint(detections: list[Detection], shape: tuple[int, int], categories: dict[int, Category],
-          min_pixels: int = 1) -> PanopticLabels:
+def paint(
+    detections: list[Detection], shape: tuple[int, int], categories: dict[int, Category], min_pixels: int = 1
+) -> PanopticLabels:
     """Scored masks -> one panoptic frame: the higher score wins where masks overlap; ids 1, 2, ...
     by descending score; a detection left with fewer than `min_pixels` pixels is dropped."""
     ids = np.zeros(shape, dtype=np.int32)
@@ -71,8 +72,10 @@ def check_labels(labels, shape: tuple[int, int], categories: dict[int, Category]
         raise UserError(f"segmenter {who} returned {type(labels).__name__}, not panotaichi.types.PanopticLabels")
     ids = np.asarray(labels.ids)
     if ids.shape != tuple(shape) or not np.issubdtype(ids.dtype, np.integer):
-        raise UserError(f"segmenter {who} returned ids of shape {ids.shape} and type {ids.dtype}; "
-                        f"expected an integer array of shape {tuple(shape)}")
+        raise UserError(
+            f"segmenter {who} returned ids of shape {ids.shape} and type {ids.dtype}; "
+            f"expected an integer array of shape {tuple(shape)}"
+        )
     if ids.size and (ids.min() < 0 or ids.max() >= 1 << 24):
         raise UserError(f"segmenter {who} returned segment ids outside [0, 2^24)")
     present = [int(i) for i in np.unique(ids) if i != 0]

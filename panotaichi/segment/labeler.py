@@ -52,8 +52,9 @@ class FrameLabeler:
     def label(self, frame: Frame, stored: StoredColor) -> FrameLabels:
         """Labels for `frame`, whose `stored_color` must be set; `stored` maps its pixels to the frame's."""
         rgb = frame.stored_color
-        labels = check_labels(self.segmenter.segment(rgb), rgb.shape[:2], self.segmenter.categories,
-                              self.segmenter.name)
+        labels = check_labels(
+            self.segmenter.segment(rgb), rgb.shape[:2], self.segmenter.categories, self.segmenter.name
+        )
         labels = replace(labels, categories=self.categories)
         if self.stuff:
             depth, K = stored.depth_to_stored(frame.depth, frame.intrinsics, (rgb.shape[1], rgb.shape[0]))

@@ -12,9 +12,14 @@ from panotaichi.segment.labeler import FrameLabeler
 
 def provenance(labeler: FrameLabeler, cfg: SegmentConfig) -> dict:
     """panoptic.json's "info": what made the labels, so a folder is continued only by the same."""
-    return {"segmenter": cfg.segmenter, "stuff": "geometry" if labeler.stuff else "none",
-            "confidence": cfg.confidence, "iou": cfg.iou, "image_size": cfg.image_size,
-            "note": "per-frame ids, made by panotaichi"}
+    return {
+        "segmenter": cfg.segmenter,
+        "stuff": "geometry" if labeler.stuff else "none",
+        "confidence": cfg.confidence,
+        "iou": cfg.iou,
+        "image_size": cfg.image_size,
+        "note": "per-frame ids, made by panotaichi",
+    }
 
 
 def label_writer(folder: Path, labeler: FrameLabeler, cfg: SegmentConfig, force: bool) -> PanopticWriter:

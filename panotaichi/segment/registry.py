@@ -40,8 +40,10 @@ def _load_user(spec: str) -> Segmenter:
         except Exception as e:
             raise UserError(f"--segment {spec!r}: {attr}() failed ({type(e).__name__}: {e})") from None
     if not isinstance(obj, Segmenter) or not isinstance(obj.categories, dict) or not obj.categories:
-        raise UserError(f"--segment {spec!r}: not a segmenter (it needs .name, a non-empty .categories dict "
-                        f"and .segment(rgb) -> PanopticLabels)")
+        raise UserError(
+            f"--segment {spec!r}: not a segmenter (it needs .name, a non-empty .categories dict "
+            f"and .segment(rgb) -> PanopticLabels)"
+        )
     return obj
 
 
@@ -53,8 +55,9 @@ def make_segmenter(cfg: SegmentConfig) -> Segmenter:
 
         return YoloSegmenter(spec, confidence=cfg.confidence, iou=cfg.iou, image_size=cfg.image_size)
     if ":" not in spec:
-        raise UserError(f"unknown segmenter {spec!r} (built-in: {', '.join(BUILTIN)}; or module:attribute "
-                        f"for your own)")
+        raise UserError(
+            f"unknown segmenter {spec!r} (built-in: {', '.join(BUILTIN)}; or module:attribute for your own)"
+        )
     return _load_user(spec)
 
 

@@ -76,7 +76,7 @@ def band(z: np.ndarray, cfg: StuffConfig) -> np.ndarray:
 
 def backproject(depth: np.ndarray, K: Intrinsics, step: int = 1) -> np.ndarray:
     """depth (H,W) -> (h,w,3) float32 camera points of every step-th pixel (0 where invalid)."""
-    d = depth[step // 2::step, step // 2::step].astype(np.float32)
+    d = depth[step // 2 :: step, step // 2 :: step].astype(np.float32)
     rows = np.arange(step // 2, depth.shape[0], step, dtype=np.float32)[:, None]
     cols = np.arange(step // 2, depth.shape[1], step, dtype=np.float32)[None, :]
     x = (cols - np.float32(K.cx)) / np.float32(K.fx) * d
@@ -195,8 +195,9 @@ def _compete(P: np.ndarray, plane: Plane, cls: int, best: np.ndarray, label: np.
     label[ok] = cls
 
 
-def _rescue(P: np.ndarray, label: np.ndarray, planes: list[Plane], up: np.ndarray, side: str,
-            pts: np.ndarray, cfg: StuffConfig) -> Plane | None:
+def _rescue(
+    P: np.ndarray, label: np.ndarray, planes: list[Plane], up: np.ndarray, side: str, pts: np.ndarray, cfg: StuffConfig
+) -> Plane | None:
     """A floor / ceiling plane among the unlabelled pixels of P (H,W,3) (label (H,W)) on its side of
     the camera and off the other planes, or None: the lowest / highest height with enough pixels
     within the RANSAC band of it, refit, kept if level and shell. Finds slivers (a strip of
@@ -235,8 +236,9 @@ def _clean(mask: np.ndarray, min_px: int) -> np.ndarray:
     return keep[lab]
 
 
-def segment_stuff(depth: np.ndarray, K: Intrinsics, cfg: StuffConfig = StuffConfig(),
-                  up: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
+def segment_stuff(
+    depth: np.ndarray, K: Intrinsics, cfg: StuffConfig = StuffConfig(), up: np.ndarray | None = None
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """geometric_stuff's masks and the up direction (3,) used: `up` when given, else estimated
     (the prior -y where no plane was found)."""
     step = max(1, int(round(np.sqrt(np.count_nonzero(depth > 0) / cfg.sample_points))))
@@ -259,8 +261,9 @@ def segment_stuff(depth: np.ndarray, K: Intrinsics, cfg: StuffConfig = StuffConf
     return {name: _clean(label == i, min_px) for i, name in enumerate(STUFF_NAMES)}, up
 
 
-def geometric_stuff(depth: np.ndarray, K: Intrinsics, cfg: StuffConfig = StuffConfig(),
-                    up: np.ndarray | None = None) -> dict[str, np.ndarray]:
+def geometric_stuff(
+    depth: np.ndarray, K: Intrinsics, cfg: StuffConfig = StuffConfig(), up: np.ndarray | None = None
+) -> dict[str, np.ndarray]:
     """depth (H,W) float32 metres, 0 = invalid, in the camera of K (pixel (col,row) has its centre at
     (col,row), OpenCV axes x right, y down, z forward).
     up: (3,) an estimate of the world's up direction in this camera's frame, or None (then estimated

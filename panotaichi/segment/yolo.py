@@ -37,8 +37,10 @@ MAX_DETECTIONS = 300
 def _torchvision_stand_in() -> dict[str, types.ModuleType]:
     """Modules the wheel imports torchvision for: NMS and training-time transforms, neither used here."""
     tv = types.ModuleType("torchvision")
-    parts = {name: types.ModuleType(f"torchvision.{name}")
-             for name in ("ops", "transforms", "transforms.functional", "datasets")}
+    parts = {
+        name: types.ModuleType(f"torchvision.{name}")
+        for name in ("ops", "transforms", "transforms.functional", "datasets")
+    }
     tv.ops, tv.transforms, tv.datasets = parts["ops"], parts["transforms"], parts["datasets"]
     parts["transforms"].functional = parts["transforms.functional"]
     parts["datasets"].ImageFolder = type("ImageFolder", (), {})  # a base class at import time
@@ -68,6 +70,7 @@ def _process_settings():
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
     return restore
 
 
@@ -134,8 +137,9 @@ def letterbox(rgb: np.ndarray, size: int) -> tuple[np.ndarray, float, tuple[int,
     dw, dh = (-nw) % STRIDE / 2, (-nh) % STRIDE / 2
     img = rgb if (nw, nh) == (w, h) else cv2.resize(rgb, (nw, nh), interpolation=cv2.INTER_LINEAR)
     top, left = int(round(dh - 0.1)), int(round(dw - 0.1))
-    img = cv2.copyMakeBorder(img, top, int(round(dh + 0.1)), left, int(round(dw + 0.1)),
-                             cv2.BORDER_CONSTANT, value=(PAD_VALUE,) * 3)
+    img = cv2.copyMakeBorder(
+        img, top, int(round(dh + 0.1)), left, int(round(dw + 0.1)), cv2.BORDER_CONSTANT, value=(PAD_VALUE,) * 3
+    )
     return img, r, (left, top)
 
 
@@ -184,8 +188,10 @@ class YoloSegmenter:
             if not len(det):
                 return []
             masks = self._masks(proto[0], det, img.shape[:2], rgb.shape[:2], r, (left, top))
-        return [Detection(category_id=int(c) + 1, score=float(s), mask=m)
-                for c, s, m in zip(det[:, 5].tolist(), det[:, 4].tolist(), masks)]
+        return [
+            Detection(category_id=int(c) + 1, score=float(s), mask=m)
+            for c, s, m in zip(det[:, 5].tolist(), det[:, 4].tolist(), masks)
+        ]
 
     def _suppress(self, p):
         """p (A, 5 + classes + 32) raw rows -> (n, 6 + 32): xyxy, score, class, mask coefficients."""
@@ -193,10 +199,10 @@ class YoloSegmenter:
 
         nc = self.num_classes
         p = p[p[:, 4] > self.confidence]
-        cls_scores = p[:, 5:5 + nc] * p[:, 4:5]  # score = objectness x class probability
+        cls_scores = p[:, 5 : 5 + nc] * p[:, 4:5]  # score = objectness x class probability
         score, cls = cls_scores.max(1)
         xy, wh = p[:, :2], p[:, 2:4]
-        rows = torch.cat([xy - wh / 2, xy + wh / 2, score[:, None], cls[:, None].float(), p[:, 5 + nc:]], 1)
+        rows = torch.cat([xy - wh / 2, xy + wh / 2, score[:, None], cls[:, None].float(), p[:, 5 + nc :]], 1)
         rows = rows[score > self.confidence]
         rows = rows[rows[:, 4].argsort(descending=True)[:MAX_CANDIDATES]]
         offset = rows[:, 5:6] * 7680.0  # one class's boxes never suppress another's
@@ -220,7 +226,7 @@ class YoloSegmenter:
         prob = F.interpolate(prob[None], (ph, pw), mode="bilinear", align_corners=False)[0]
         H, W = image_hw
         left, top = pad
-        prob = prob[:, top:top + int(round(H * r)), left:left + int(round(W * r))].numpy()
+        prob = prob[:, top : top + int(round(H * r)), left : left + int(round(W * r))].numpy()
         if prob.shape[1:] != (H, W):
             prob = np.stack([cv2.resize(m, (W, H), interpolation=cv2.INTER_LINEAR) for m in prob])
         return list(prob > 0.5)

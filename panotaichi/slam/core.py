@@ -82,8 +82,9 @@ class SlamCore:
         if not bool(valid.any()):
             raise InputError(f"frame {view.frame.name} has no valid depth to initialise the map from")
         self.scene_radius = float(view.depth.max()) / self.cfg.mapping.scene_radius_depth_ratio
-        means, colors, radius = gaussians_from_pixels(view.color, view.depth, valid, view.c2w,
-                                                      self.intrinsics, self.cfg.map.init_subsample)
+        means, colors, radius = gaussians_from_pixels(
+            view.color, view.depth, valid, view.c2w, self.intrinsics, self.cfg.map.init_subsample
+        )
         with self.gmap.lock:
             self._init_added = self.gmap.add(means, colors, radius, self.cfg.map.init_opacity)
             self._init_index = view.frame.index
@@ -98,15 +99,24 @@ class SlamCore:
         with self.gmap.lock:
             added = self._init_added if frame.index == self._init_index else self._densify(view)
             window = self.keyframes.window(view, mcfg.window)
-            loss, iterations, pruned = map_window(self.gmap, window, self.intrinsics, mcfg,
-                                                  self.scene_radius * mcfg.prune_max_radius_frac, self._gen)
+            loss, iterations, pruned = map_window(
+                self.gmap, window, self.intrinsics, mcfg, self.scene_radius * mcfg.prune_max_radius_frac, self._gen
+            )
             is_keyframe = frame.index % max(mcfg.keyframe_every, 1) == 0
             if is_keyframe:
                 self.keyframes.add(view)
             self._snapshot = self.gmap.snapshot()
             n = self.gmap.n
-        return MapResult(is_keyframe, added, pruned, n, loss, iterations, time.perf_counter() - t0,
-                         [(v.frame, v.c2w) for v in window])
+        return MapResult(
+            is_keyframe,
+            added,
+            pruned,
+            n,
+            loss,
+            iterations,
+            time.perf_counter() - t0,
+            [(v.frame, v.c2w) for v in window],
+        )
 
     def _densify(self, view: View) -> int:
         """Add Gaussians where the paper's densification mask (Eq. 5) is set; caller holds the lock."""
@@ -114,8 +124,9 @@ class SlamCore:
             snap = self.gmap.activated()
             out = render_snapshot(snap, world_to_camera(snap.means, view.c2w), self.intrinsics, layers="both")
             mask = densify_mask(out, view.depth, self.cfg.densify)
-        means, colors, radius = gaussians_from_pixels(view.color, view.depth, mask, view.c2w,
-                                                      self.intrinsics, self.cfg.map.init_subsample)
+        means, colors, radius = gaussians_from_pixels(
+            view.color, view.depth, mask, view.c2w, self.intrinsics, self.cfg.map.init_subsample
+        )
         return self.gmap.add(means, colors, radius, self.cfg.map.init_opacity)
 
     # -- rendering, checkpoints ----------------------------------------------------------------

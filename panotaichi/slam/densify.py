@@ -11,8 +11,11 @@ from panotaichi.types import Intrinsics, RenderOutput
 
 def pixel_grid(intr: Intrinsics, device) -> tuple[torch.Tensor, torch.Tensor]:
     """(H,W) column and row coordinates of the pixel centres (a pixel's centre is at (col,row))."""
-    rows, cols = torch.meshgrid(torch.arange(intr.height, dtype=torch.float32, device=device),
-                                torch.arange(intr.width, dtype=torch.float32, device=device), indexing="ij")
+    rows, cols = torch.meshgrid(
+        torch.arange(intr.height, dtype=torch.float32, device=device),
+        torch.arange(intr.width, dtype=torch.float32, device=device),
+        indexing="ij",
+    )
     return cols, rows
 
 
@@ -32,8 +35,9 @@ def subsample_mask(mask: torch.Tensor, step: int) -> torch.Tensor:
     return mask & grid
 
 
-def gaussians_from_pixels(color: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, c2w: np.ndarray,
-                          intr: Intrinsics, step: int = 1) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def gaussians_from_pixels(
+    color: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, c2w: np.ndarray, intr: Intrinsics, step: int = 1
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """PanoSLAM's initialisation for the pixels of mask (H,W) that have depth: centre = back-projected
     depth (world), radius = depth / f (one pixel; `step` pixels when subsampled), colour = pixel colour.
 

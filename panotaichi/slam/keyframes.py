@@ -87,34 +87,52 @@ class Keyframes:
 def _labels_state(labels: PanopticLabels | None):
     if labels is None:
         return None
-    return {"ids": torch.from_numpy(labels.ids.copy()),
-            "segments": [(s.id, s.category_id, s.iscrowd, s.score) for s in labels.segments.values()],
-            "categories": [(c.id, c.name, c.isthing, tuple(c.color)) for c in labels.categories.values()]}
+    return {
+        "ids": torch.from_numpy(labels.ids.copy()),
+        "segments": [(s.id, s.category_id, s.iscrowd, s.score) for s in labels.segments.values()],
+        "categories": [(c.id, c.name, c.isthing, tuple(c.color)) for c in labels.categories.values()],
+    }
 
 
 def _labels_from_state(d) -> PanopticLabels | None:
     if d is None:
         return None
-    return PanopticLabels(ids=d["ids"].numpy(), segments={s[0]: Segment(*s) for s in d["segments"]},
-                          categories={c[0]: Category(*c) for c in d["categories"]})
+    return PanopticLabels(
+        ids=d["ids"].numpy(),
+        segments={s[0]: Segment(*s) for s in d["segments"]},
+        categories={c[0]: Category(*c) for c in d["categories"]},
+    )
 
 
 def view_state(view: View) -> dict:
     """A View as tensors and plain values (for torch.save, also with weights_only loading)."""
     f = view.frame
     return {
-        "index": f.index, "frame_id": f.frame_id, "timestamp": f.timestamp, "name": f.name,
-        "color": torch.from_numpy(np.ascontiguousarray(f.color)), "depth": torch.from_numpy(f.depth.copy()),
+        "index": f.index,
+        "frame_id": f.frame_id,
+        "timestamp": f.timestamp,
+        "name": f.name,
+        "color": torch.from_numpy(np.ascontiguousarray(f.color)),
+        "depth": torch.from_numpy(f.depth.copy()),
         "intrinsics": dataclasses.astuple(f.intrinsics),
         "pose_gt": None if f.pose_gt is None else torch.from_numpy(np.asarray(f.pose_gt, np.float64)),
-        "pseudo_labels": _labels_state(f.pseudo_labels), "gt_labels": _labels_state(f.gt_labels),
+        "pseudo_labels": _labels_state(f.pseudo_labels),
+        "gt_labels": _labels_state(f.gt_labels),
         "c2w": torch.from_numpy(view.c2w.copy()),
     }
 
 
 def view_from_state(d: dict, device) -> View:
-    frame = Frame(index=d["index"], frame_id=d["frame_id"], timestamp=d["timestamp"], name=d["name"],
-                  color=d["color"].numpy(), depth=d["depth"].numpy(), intrinsics=Intrinsics(*d["intrinsics"]),
-                  pose_gt=None if d["pose_gt"] is None else d["pose_gt"].numpy(),
-                  pseudo_labels=_labels_from_state(d["pseudo_labels"]), gt_labels=_labels_from_state(d["gt_labels"]))
+    frame = Frame(
+        index=d["index"],
+        frame_id=d["frame_id"],
+        timestamp=d["timestamp"],
+        name=d["name"],
+        color=d["color"].numpy(),
+        depth=d["depth"].numpy(),
+        intrinsics=Intrinsics(*d["intrinsics"]),
+        pose_gt=None if d["pose_gt"] is None else d["pose_gt"].numpy(),
+        pseudo_labels=_labels_from_state(d["pseudo_labels"]),
+        gt_labels=_labels_from_state(d["gt_labels"]),
+    )
     return view_of(frame, d["c2w"].numpy(), device)

@@ -41,8 +41,9 @@ def ssim(a: torch.Tensor, b: torch.Tensor, size: int = 11, sigma: float = 1.5) -
     stack = torch.cat([x, y, x * x, y * y, x * y])[None]  # (1,5C,H,W)
     w = _window_1d(size, sigma, 5 * c, str(a.device))
     pad = size // 2
-    blurred = F.conv2d(F.conv2d(stack, w, padding=(0, pad), groups=5 * c),
-                       w.transpose(2, 3), padding=(pad, 0), groups=5 * c)[0]
+    blurred = F.conv2d(
+        F.conv2d(stack, w, padding=(0, pad), groups=5 * c), w.transpose(2, 3), padding=(pad, 0), groups=5 * c
+    )[0]
     mx, my, xx, yy, xy = blurred.split(c)
     sxx, syy, sxy = xx - mx * mx, yy - my * my, xy - mx * my
     c1, c2 = 0.01**2, 0.03**2

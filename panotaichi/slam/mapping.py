@@ -37,21 +37,23 @@ def means_lr(cfg: MappingConfig, intr: Intrinsics) -> float:
     return cfg.lr_means * cfg.lr_means_reference_focal / (0.5 * (intr.fx + intr.fy))
 
 
-def _optimizer(gmap: GaussianMap, cfg: MappingConfig, lr_means: float, state: dict | None = None,
-               keep: torch.Tensor | None = None) -> torch.optim.Adam:
+def _optimizer(
+    gmap: GaussianMap, cfg: MappingConfig, lr_means: float, state: dict | None = None, keep: torch.Tensor | None = None
+) -> torch.optim.Adam:
     """Adam over the map's geometry leaves; carries Adam's moments over a pruning when given."""
-    lrs = {"means": lr_means, "colors": cfg.lr_colors, "log_radius": cfg.lr_log_radius,
-           "opacity_logit": cfg.lr_opacity}
+    lrs = {"means": lr_means, "colors": cfg.lr_colors, "log_radius": cfg.lr_log_radius, "opacity_logit": cfg.lr_opacity}
     params = gmap.geometry_params()
     # fused: one kernel over all four tensors, 17 -> 5 ms a step at 300k Gaussians on the CPU
-    opt = torch.optim.Adam([{"params": [params[k]], "lr": lrs[k], "name": k} for k in GEOMETRY_FIELDS],
-                           fused=True)
+    opt = torch.optim.Adam([{"params": [params[k]], "lr": lrs[k], "name": k} for k in GEOMETRY_FIELDS], fused=True)
     if state is not None:
         for k in GEOMETRY_FIELDS:
             old = state.get(k)
             if old:
-                opt.state[params[k]] = {"step": old["step"], "exp_avg": old["exp_avg"][keep],
-                                        "exp_avg_sq": old["exp_avg_sq"][keep]}
+                opt.state[params[k]] = {
+                    "step": old["step"],
+                    "exp_avg": old["exp_avg"][keep],
+                    "exp_avg_sq": old["exp_avg_sq"][keep],
+                }
     return opt
 
 
@@ -59,8 +61,14 @@ def _moments(opt: torch.optim.Adam) -> dict:
     return {g["name"]: opt.state.get(g["params"][0], {}) for g in opt.param_groups}
 
 
-def map_window(gmap: GaussianMap, window: list[View], intr: Intrinsics, cfg: MappingConfig,
-               max_radius: float, generator: torch.Generator) -> tuple[float, int, int]:
+def map_window(
+    gmap: GaussianMap,
+    window: list[View],
+    intr: Intrinsics,
+    cfg: MappingConfig,
+    max_radius: float,
+    generator: torch.Generator,
+) -> tuple[float, int, int]:
     """Run cfg.iterations steps, each on one view drawn at random from the window (SplaTAM), pruning
     every cfg.prune_every steps and at the end. Caller holds gmap.lock.
 
@@ -89,5 +97,5 @@ def map_window(gmap: GaussianMap, window: list[View], intr: Intrinsics, cfg: Map
                 if gmap.n == 0:
                     break
                 opt = _optimizer(gmap, cfg, lr_means, moments, keep)
-    tail = losses[-min(len(losses), 10):]
+    tail = losses[-min(len(losses), 10) :]
     return sum(tail) / len(tail), it, pruned

@@ -15,11 +15,13 @@ from panotaichi.geometry import invert_pose, make_pose, quat_to_rotmat, rotmat_t
 def quat_to_rotmat_torch(q: torch.Tensor) -> torch.Tensor:
     """q (4,) (qx,qy,qz,qw), any length -> (3,3) rotation, differentiable."""
     x, y, z, w = q / q.norm()
-    return torch.stack([
-        torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)]),
-        torch.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)]),
-        torch.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]),
-    ])
+    return torch.stack(
+        [
+            torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)]),
+            torch.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)]),
+            torch.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]),
+        ]
+    )
 
 
 def world_to_camera(points: torch.Tensor, c2w: np.ndarray) -> torch.Tensor:

@@ -35,8 +35,9 @@ class TrackResult(NamedTuple):
     seconds: float
 
 
-def near_view(snap: MapSnapshot, base: torch.Tensor, intr: Intrinsics, margin: float
-              ) -> tuple[MapSnapshot, torch.Tensor]:
+def near_view(
+    snap: MapSnapshot, base: torch.Tensor, intr: Intrinsics, margin: float
+) -> tuple[MapSnapshot, torch.Tensor]:
     """The Gaussians that can reach the image while the camera moves by a tracking correction.
 
     base (N,3): centres in the predicted camera. A Gaussian is kept when its colour footprint
@@ -91,9 +92,17 @@ def downsampled(view: View, intr: Intrinsics, factor: int) -> tuple[View, Intrin
     return View(view.frame, color.contiguous(), depth, view.c2w), crop.resized(w // factor, h // factor)
 
 
-def _refine(snap: MapSnapshot, base: torch.Tensor, view: View, intr: Intrinsics, cfg: TrackingConfig,
-            iterations: int, dq0: torch.Tensor, dt0: torch.Tensor, full_width: int
-            ) -> tuple[float, torch.Tensor, torch.Tensor, int]:
+def _refine(
+    snap: MapSnapshot,
+    base: torch.Tensor,
+    view: View,
+    intr: Intrinsics,
+    cfg: TrackingConfig,
+    iterations: int,
+    dq0: torch.Tensor,
+    dt0: torch.Tensor,
+    full_width: int,
+) -> tuple[float, torch.Tensor, torch.Tensor, int]:
     """Adam on a pose correction (dq, dt) from (dq0, dt0). base (N,3): centres in the predicted
     camera; full_width: the image width at full resolution (intr may be a coarse level).
     Returns (best loss, its dq, its dt, iterations run)."""
@@ -102,8 +111,9 @@ def _refine(snap: MapSnapshot, base: torch.Tensor, view: View, intr: Intrinsics,
     scale = 1.0  # step-size factor, cut by cfg.lr_decay on each plateau
 
     def adam():
-        return torch.optim.Adam([{"params": [dq], "lr": cfg.lr_rotation * scale},
-                                 {"params": [dt], "lr": cfg.lr_translation * scale}])
+        return torch.optim.Adam(
+            [{"params": [dq], "lr": cfg.lr_rotation * scale}, {"params": [dt], "lr": cfg.lr_translation * scale}]
+        )
 
     opt = adam()
     best = (math.inf, dq0.clone(), dt0.clone())
@@ -143,8 +153,9 @@ def _refine(snap: MapSnapshot, base: torch.Tensor, view: View, intr: Intrinsics,
     return best[0], best[1], best[2], it
 
 
-def track_frame(snap: MapSnapshot, view: View, init_c2w: np.ndarray, intr: Intrinsics,
-                cfg: TrackingConfig) -> tuple[np.ndarray, float, int]:
+def track_frame(
+    snap: MapSnapshot, view: View, init_c2w: np.ndarray, intr: Intrinsics, cfg: TrackingConfig
+) -> tuple[np.ndarray, float, int]:
     """Refine the pose of `view` from init_c2w (4,4): the first cfg.coarse_iterations at
     1/cfg.coarse_factor resolution (a quarter of the cost each), the rest at full resolution.
     Returns (best c2w, best full-resolution loss, iterations run)."""

@@ -15,7 +15,6 @@ key sits in at most one slot (any carrier of k passing a slot before k's positio
 already < k). Lookups probe from home until they meet the key or an empty slot.
 """
 
-
 import taichi as ti
 import torch
 
@@ -43,8 +42,11 @@ def _home(key, mask):
 
 
 @ti.kernel
-def _insert(keys: ti.types.ndarray(dtype=ti.i64, ndim=1), table: ti.types.ndarray(dtype=ti.i64, ndim=1),
-            overflow: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+def _insert(
+    keys: ti.types.ndarray(dtype=ti.i64, ndim=1),
+    table: ti.types.ndarray(dtype=ti.i64, ndim=1),
+    overflow: ti.types.ndarray(dtype=ti.i32, ndim=1),
+):
     mask = ti.cast(table.shape[0] - 1, ti.i64)
     for i in keys:
         k = keys[i]
@@ -68,8 +70,11 @@ def _insert(keys: ti.types.ndarray(dtype=ti.i64, ndim=1), table: ti.types.ndarra
 
 
 @ti.kernel
-def _lookup(keys: ti.types.ndarray(dtype=ti.i64, ndim=1), table: ti.types.ndarray(dtype=ti.i64, ndim=1),
-            slots: ti.types.ndarray(dtype=ti.i64, ndim=1)):
+def _lookup(
+    keys: ti.types.ndarray(dtype=ti.i64, ndim=1),
+    table: ti.types.ndarray(dtype=ti.i64, ndim=1),
+    slots: ti.types.ndarray(dtype=ti.i64, ndim=1),
+):
     mask = ti.cast(table.shape[0] - 1, ti.i64)
     for i in keys:
         k = keys[i]
@@ -90,9 +95,13 @@ def _lookup(keys: ti.types.ndarray(dtype=ti.i64, ndim=1), table: ti.types.ndarra
 
 
 @ti.kernel
-def _voxel_keys(depth: ti.types.ndarray(dtype=ti.f32, ndim=3), c2w: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                kinv: ti.types.ndarray(dtype=ti.f32, ndim=1), inv_voxel: ti.f32,
-                keys: ti.types.ndarray(dtype=ti.i64, ndim=1)):
+def _voxel_keys(
+    depth: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    c2w: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    kinv: ti.types.ndarray(dtype=ti.f32, ndim=1),
+    inv_voxel: ti.f32,
+    keys: ti.types.ndarray(dtype=ti.i64, ndim=1),
+):
     # Eq. 11: P = E^-1 G^-1 d p, then quantise to the voxel grid
     n_t, h, w = depth.shape[0], depth.shape[1], depth.shape[2]
     for t, r, c in ti.ndrange(n_t, h, w):
@@ -110,17 +119,24 @@ def _voxel_keys(depth: ti.types.ndarray(dtype=ti.f32, ndim=3), c2w: ti.types.nda
 
 
 @ti.kernel
-def _count(slots: ti.types.ndarray(dtype=ti.i64, ndim=1), weights: ti.types.ndarray(dtype=ti.i32, ndim=1),
-           counts: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+def _count(
+    slots: ti.types.ndarray(dtype=ti.i64, ndim=1),
+    weights: ti.types.ndarray(dtype=ti.i32, ndim=1),
+    counts: ti.types.ndarray(dtype=ti.i32, ndim=1),
+):
     for i in slots:
         if slots[i] >= 0:
             ti.atomic_add(counts[slots[i]], weights[i])
 
 
 @ti.kernel
-def _best_label(table: ti.types.ndarray(dtype=ti.i64, ndim=1), votes: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                pixels: ti.types.ndarray(dtype=ti.i32, ndim=1), best: ti.types.ndarray(dtype=ti.i64, ndim=1),
-                total: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+def _best_label(
+    table: ti.types.ndarray(dtype=ti.i64, ndim=1),
+    votes: ti.types.ndarray(dtype=ti.i32, ndim=1),
+    pixels: ti.types.ndarray(dtype=ti.i32, ndim=1),
+    best: ti.types.ndarray(dtype=ti.i64, ndim=1),
+    total: ti.types.ndarray(dtype=ti.i32, ndim=1),
+):
     # pair key = voxel slot << 24 | label. best[voxel] = max over its labels of
     # votes (16 bits) << 47 | pixels (16 bits) << 31 | label: most votes, then most pixels
     for s in table:
@@ -192,9 +208,11 @@ class KeyTable:
         if not self._try_insert(live):
             # Cannot happen at half load with working 64-bit atomics; seen on Mesa's software
             # Vulkan, whose i64 atomic_min does not take effect.
-            raise RuntimeError(f"voxel hash insertion failed at {len(live)}/{capacity} slots on Taichi's "
-                               f"{backend.info().arch} backend (64-bit atomics not working?); "
-                               "use --arch cpu or cuda")
+            raise RuntimeError(
+                f"voxel hash insertion failed at {len(live)}/{capacity} slots on Taichi's "
+                f"{backend.info().arch} backend (64-bit atomics not working?); "
+                "use --arch cpu or cuda"
+            )
 
     def slot_map(self) -> torch.Tensor:
         """(old_capacity,) int64: the current slot of each slot of `before_growth` (-1 = was empty)."""
@@ -256,8 +274,9 @@ class VoteTable:
             self.pixels = self.pairs.remap(self.pixels)
         return slots
 
-    def add(self, slots: torch.Tensor, labels: torch.Tensor, views: torch.Tensor,
-            view_weights: torch.Tensor | None = None) -> None:
+    def add(
+        self, slots: torch.Tensor, labels: torch.Tensor, views: torch.Tensor, view_weights: torch.Tensor | None = None
+    ) -> None:
         """slots (M,) int64 voxel slot per point (-1 = none); labels (M,) int64 in [0, 2^24) or -1
         (no vote); views (M,) int64 in [0, 64): the view of each point; view_weights (V,) int32."""
         voting = (slots >= 0) & (labels >= 0)
@@ -270,8 +289,11 @@ class VoteTable:
         triples = self._triples.table[self._triples.table != EMPTY]
         view = triples & ((1 << _VIEW_BITS) - 1)
         n_views = int(view.max()) + 1 if len(view) else 1
-        weights = torch.ones(n_views, dtype=torch.int32, device=self.device) if view_weights is None else \
-            view_weights.to(self.device, torch.int32)
+        weights = (
+            torch.ones(n_views, dtype=torch.int32, device=self.device)
+            if view_weights is None
+            else view_weights.to(self.device, torch.int32)
+        )
         backend.launch(_count, self.pairs.lookup(triples >> _VIEW_BITS), weights[view].contiguous(), self.votes)
 
     def winners(self, n_voxels: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -282,8 +304,11 @@ class VoteTable:
         backend.launch(_best_label, self.pairs.table, self.votes, self.pixels, best, total)
         has = best >= 0
         label = torch.where(has, best & _MAX_LABEL, torch.full_like(best, -1))
-        share = torch.where(has, (best >> 47).to(torch.float32) / total.clamp(min=1).to(torch.float32),
-                            torch.zeros(n_voxels, device=self.device))
+        share = torch.where(
+            has,
+            (best >> 47).to(torch.float32) / total.clamp(min=1).to(torch.float32),
+            torch.zeros(n_voxels, device=self.device),
+        )
         return label, share
 
     def remap_voxels(self, voxel_map: torch.Tensor) -> None:
@@ -298,8 +323,13 @@ class VoteTable:
         self.pixels[slots] = pixels
 
 
-def majority_vote(slots: torch.Tensor, labels: torch.Tensor, n_voxels: int, views: torch.Tensor | None = None,
-                  view_weights: torch.Tensor | None = None):
+def majority_vote(
+    slots: torch.Tensor,
+    labels: torch.Tensor,
+    n_voxels: int,
+    views: torch.Tensor | None = None,
+    view_weights: torch.Tensor | None = None,
+):
     """Per-voxel winning label in one go (Eq. 12's mean of one-hot predictions, arg-maxed): see
     VoteTable. Without `views` every point is its own view, i.e. one vote per pixel."""
     table = VoteTable(slots.device)

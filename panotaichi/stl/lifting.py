@@ -64,8 +64,9 @@ def _segment_index(labels: PanopticLabels) -> tuple[np.ndarray, np.ndarray, np.n
     found = (seg_ids[pos] == flat) if len(seg_ids) else np.zeros(flat.shape, bool)
     local = np.where(found & (flat != 0), pos, -1)
     cats = np.array([labels.segments[int(i)].category_id for i in seg_ids], dtype=np.int64)
-    things = np.array([labels.categories[int(c)].isthing if int(c) in labels.categories else True
-                       for c in cats], dtype=bool)
+    things = np.array(
+        [labels.categories[int(c)].isthing if int(c) in labels.categories else True for c in cats], dtype=bool
+    )
     return local, cats, things
 
 
@@ -143,8 +144,7 @@ class SpatialTemporalLifting:
             conf = np.where(take, share[np.maximum(s, 0)], 0.0).astype(np.float32)
             labels.append(self._to_labels(refined.reshape(h, w)))
             confidence.append(conf.reshape(h, w))
-        return LiftResult(labels, confidence, time.perf_counter() - start, kernel_s,
-                          int((keys != EMPTY).sum()))
+        return LiftResult(labels, confidence, time.perf_counter() - start, kernel_s, int((keys != EMPTY).sum()))
 
     def _associate(self, pl: PanopticLabels, slots: np.ndarray, vote: bool) -> np.ndarray:
         """Track of every pixel of one frame (-1 = void); updates the voxel memory and, with
@@ -166,9 +166,12 @@ class SpatialTemporalLifting:
                 continue
             n_known = overlap[j].sum()
             best = int(overlap[j].argmax()) if n_known else -1
-            if (best >= 0 and overlap[j, best] >= self.cfg.min_pixels
-                    and overlap[j, best] >= self.cfg.min_overlap * n_known
-                    and self.track_thing[best] == bool(things[j])):
+            if (
+                best >= 0
+                and overlap[j, best] >= self.cfg.min_pixels
+                and overlap[j, best] >= self.cfg.min_overlap * n_known
+                and self.track_thing[best] == bool(things[j])
+            ):
                 seg_track[j] = best
             else:
                 seg_track[j] = self._new_track(bool(things[j]))
@@ -183,10 +186,16 @@ class SpatialTemporalLifting:
     def state_dict(self) -> dict:
         """The voxel table, votes and memory (meaningful with `persistent`) and the tracks' votes."""
         v = self.votes
-        return {"table": self.table.table.clone(), "memory": torch.from_numpy(self.memory.copy()),
-                "pairs": v.pairs.table.clone(), "votes": v.votes.clone(), "pixels": v.pixels.clone(),
-                "track_thing": list(self.track_thing), "class_votes": [dict(c) for c in self.class_votes],
-                "voted": sorted(self.voted)}
+        return {
+            "table": self.table.table.clone(),
+            "memory": torch.from_numpy(self.memory.copy()),
+            "pairs": v.pairs.table.clone(),
+            "votes": v.votes.clone(),
+            "pixels": v.pixels.clone(),
+            "track_thing": list(self.track_thing),
+            "class_votes": [dict(c) for c in self.class_votes],
+            "voted": sorted(self.voted),
+        }
 
     def load_state_dict(self, d: dict) -> None:
         self.table.table = d["table"].to(self.device).clone()

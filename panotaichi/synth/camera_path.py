@@ -31,9 +31,14 @@ def camera_path(rng: np.random.Generator, n: int, room: Room) -> np.ndarray:
     zx, zy = room.camera_zone * 0.9
     w1, w2 = rng.uniform(0.018, 0.024), rng.uniform(0.022, 0.03)
     jitter = lambda k, a: a * (np.sin(0.23 * t + ph[k]) + 0.6 * np.sin(0.41 * t + ph[k + 1]))  # noqa: E731
-    pos = np.stack([zx * np.sin(w1 * t + ph[0]) + jitter(6, 0.002),
-                    zy * np.sin(w2 * t + ph[1]) + jitter(7, 0.002),
-                    1.35 + 0.12 * np.sin(0.013 * t + ph[2]) + jitter(8, 0.0015)], axis=-1)
+    pos = np.stack(
+        [
+            zx * np.sin(w1 * t + ph[0]) + jitter(6, 0.002),
+            zy * np.sin(w2 * t + ph[1]) + jitter(7, 0.002),
+            1.35 + 0.12 * np.sin(0.013 * t + ph[2]) + jitter(8, 0.0015),
+        ],
+        axis=-1,
+    )
     direction = 1.0 if rng.uniform() < 0.5 else -1.0
     yaw = ph[3] + direction * 0.009 * t + 0.25 * np.sin(0.015 * t + ph[4]) + jitter(9, 0.0015)
     pitch = -0.22 + 0.08 * np.sin(0.02 * t + ph[5]) + jitter(10, 0.001)

@@ -62,8 +62,9 @@ def synth_scene(out_dir: str | Path, cfg: SynthConfig, progress: bool = True, ov
             rgbd.write(i, color, depth, poses[i])
             present = {int(k): renderer.segments[int(k)] for k in np.unique(ids) if k != 0}
             gt.write(stem, ids, present, image_id=i)
-            p_ids, p_segs = pseudo_labels(ids, present, CATEGORY_DICT,
-                                          np.random.default_rng([cfg.seed, _NOISE, i]), cfg.noise, cfg)
+            p_ids, p_segs = pseudo_labels(
+                ids, present, CATEGORY_DICT, np.random.default_rng([cfg.seed, _NOISE, i]), cfg.noise, cfg
+            )
             pred.write(stem, p_ids, p_segs, image_id=i)
     gt.close()
     pred.close()

@@ -178,9 +178,14 @@ def _one_stuff_segment(f: _Frame) -> None:
     f.remap(table)
 
 
-def pseudo_labels(ids: np.ndarray, segments: dict[int, Segment], categories: dict[int, Category],
-                  rng: np.random.Generator, level: float, cfg: SynthConfig = SynthConfig()
-                  ) -> tuple[np.ndarray, dict[int, Segment]]:
+def pseudo_labels(
+    ids: np.ndarray,
+    segments: dict[int, Segment],
+    categories: dict[int, Category],
+    rng: np.random.Generator,
+    level: float,
+    cfg: SynthConfig = SynthConfig(),
+) -> tuple[np.ndarray, dict[int, Segment]]:
     """ids (H,W) int ground-truth segment ids (0 = void), segments id -> Segment ->
     ((H,W) int32 pseudo-label ids, id -> Segment with a score)."""
     H, W = ids.shape
@@ -188,8 +193,7 @@ def pseudo_labels(ids: np.ndarray, segments: dict[int, Segment], categories: dic
     lab = np.searchsorted(present, ids) + 1
     lab[ids == 0] = 0
     isthing = {c.id: c.isthing for c in categories.values()}
-    f = _Frame(lab.astype(np.int64), np.array([0] + [segments[int(i)].category_id for i in present], np.int64),
-               isthing)
+    f = _Frame(lab.astype(np.int64), np.array([0] + [segments[int(i)].category_id for i in present], np.int64), isthing)
     px = level * W / 320.0  # pixel amplitudes are given at 320 wide
     p = lambda rate: min(1.0, rate * level)  # noqa: E731
 
@@ -222,6 +226,5 @@ def pseudo_labels(ids: np.ndarray, segments: dict[int, Segment], categories: dic
     lut[live] = new_ids
     doubtful = np.array([int(k) in f.doubtful for k in live], bool)
     scores = np.where(doubtful, rng.uniform(0.3, 0.8, size=len(live)), rng.uniform(0.6, 1.0, size=len(live)))
-    out = {int(i): Segment(int(i), int(f.cat[k]), score=round(float(s), 4))
-           for i, k, s in zip(new_ids, live, scores)}
+    out = {int(i): Segment(int(i), int(f.cat[k]), score=round(float(s), 4)) for i, k, s in zip(new_ids, live, scores)}
     return lut[f.lab].astype(np.int32), out

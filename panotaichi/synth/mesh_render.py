@@ -31,8 +31,11 @@ def load_coloured_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.nda
         raise InputError("not a triangle mesh Open3D can read (no faces found)", path)
     if not mesh.has_vertex_colors():
         raise InputError("mesh has no vertex colours", path)
-    return (np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.triangles, dtype=np.int32),
-            np.asarray(mesh.vertex_colors, dtype=np.float32))
+    return (
+        np.asarray(mesh.vertices, dtype=np.float32),
+        np.asarray(mesh.triangles, dtype=np.int32),
+        np.asarray(mesh.vertex_colors, dtype=np.float32),
+    )
 
 
 class MeshRenderer:
@@ -56,8 +59,15 @@ class MeshRenderer:
         return np.round(np.clip(rgb, 0, 1) * 255).astype(np.uint8), hits.depth
 
 
-def render_mesh(mesh_path: str | Path, traj_path: str | Path, out_dir: str | Path, size: tuple[int, int] | None = None,
-                frames: int = 0, progress: bool = True, overwrite: bool = False) -> Path:
+def render_mesh(
+    mesh_path: str | Path,
+    traj_path: str | Path,
+    out_dir: str | Path,
+    size: tuple[int, int] | None = None,
+    frames: int = 0,
+    progress: bool = True,
+    overwrite: bool = False,
+) -> Path:
     """Render the first `frames` poses (0 = all) of traj_path. Intrinsics: the cam_params.json beside
     the trajectory (or in its parent), else Replica's 1200x680 camera; `size` resamples them.
     out_dir: absent or empty, or (overwrite) holding an earlier scene."""

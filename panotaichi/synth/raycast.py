@@ -18,8 +18,7 @@ from panotaichi.types import Intrinsics
 
 def camera_directions(intr: Intrinsics) -> np.ndarray:
     """(H,W,3) float64 camera-frame ray directions with z = 1."""
-    cols, rows = np.meshgrid(np.arange(intr.width, dtype=np.float64),
-                             np.arange(intr.height, dtype=np.float64))
+    cols, rows = np.meshgrid(np.arange(intr.width, dtype=np.float64), np.arange(intr.height, dtype=np.float64))
     return np.stack([(cols - intr.cx) / intr.fx, (rows - intr.cy) / intr.fy, np.ones_like(cols)], axis=-1)
 
 
@@ -81,7 +80,12 @@ class Raycaster:
         geom[~valid] = -1
         tri = out["primitive_ids"].numpy().astype(np.int64)
         tri[~valid] = -1
-        return Hits(depth=depth.reshape(H, W), geometry=geom.reshape(H, W), triangle=tri.reshape(H, W),
-                    bary=out["primitive_uvs"].numpy().reshape(H, W, 2),
-                    normal=out["primitive_normals"].numpy().reshape(H, W, 3),
-                    origin=rays[0, :3].copy(), dirs=rays[:, 3:].reshape(H, W, 3))
+        return Hits(
+            depth=depth.reshape(H, W),
+            geometry=geom.reshape(H, W),
+            triangle=tri.reshape(H, W),
+            bary=out["primitive_uvs"].numpy().reshape(H, W, 2),
+            normal=out["primitive_normals"].numpy().reshape(H, W, 3),
+            origin=rays[0, :3].copy(),
+            dirs=rays[:, 3:].reshape(H, W, 3),
+        )

@@ -24,8 +24,16 @@ JPEG_QUALITY = 95
 
 # Every file a written scene holds, so that --overwrite removes exactly those (and no stale frame
 # of a longer earlier scene survives to be read with the new one).
-SCENE_FILES = ("results/frame*.jpg", "results/depth*.png", "traj.txt", "cam_params.json",
-               "panoptic_gt/*.png", "panoptic_gt/panoptic.json", "panoptic_pred/*.png", "panoptic_pred/panoptic.json")
+SCENE_FILES = (
+    "results/frame*.jpg",
+    "results/depth*.png",
+    "traj.txt",
+    "cam_params.json",
+    "panoptic_gt/*.png",
+    "panoptic_gt/panoptic.json",
+    "panoptic_pred/*.png",
+    "panoptic_pred/panoptic.json",
+)
 
 
 def prepare_output(out_dir: str | Path, overwrite: bool) -> Path:
@@ -50,8 +58,17 @@ class ReplicaWriter:
         self.out = Path(out_dir)
         self.results = self.out / "results"
         self.results.mkdir(parents=True, exist_ok=True)
-        cam = {"camera": {"w": intr.width, "h": intr.height, "fx": intr.fx, "fy": intr.fy,
-                          "cx": intr.cx, "cy": intr.cy, "scale": DEPTH_SCALE}}
+        cam = {
+            "camera": {
+                "w": intr.width,
+                "h": intr.height,
+                "fx": intr.fx,
+                "fy": intr.fy,
+                "cx": intr.cx,
+                "cy": intr.cy,
+                "scale": DEPTH_SCALE,
+            }
+        }
         (self.out / "cam_params.json").write_text(json.dumps(cam, indent=4) + "\n")
         self._traj = open(self.out / "traj.txt", "w")
 
@@ -95,9 +112,11 @@ def find_cam_params(traj: str | Path) -> Intrinsics | None:
         if path.is_file():
             try:
                 cam = json.loads(path.read_text())["camera"]
-                return Intrinsics(float(cam["fx"]), float(cam["fy"]), float(cam["cx"]), float(cam["cy"]),
-                                  int(cam["w"]), int(cam["h"]))
+                return Intrinsics(
+                    float(cam["fx"]), float(cam["fy"]), float(cam["cx"]), float(cam["cy"]), int(cam["w"]), int(cam["h"])
+                )
             except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-                raise InputError(f"expected {{\"camera\": {{\"w\",\"h\",\"fx\",\"fy\",\"cx\",\"cy\"}}}} "
-                                 f"({type(e).__name__}: {e})", path) from None
+                raise InputError(
+                    f'expected {{"camera": {{"w","h","fx","fy","cx","cy"}}}} ({type(e).__name__}: {e})', path
+                ) from None
     return None

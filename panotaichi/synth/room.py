@@ -41,6 +41,7 @@ class Room:
 
 # --- primitive shapes, local coordinates -----------------------------------------------------
 
+
 def _box(x0, y0, z0, w, d, h):
     m = o3d.geometry.TriangleMesh.create_box(w, d, h).translate((x0, y0, z0))
     return np.asarray(m.vertices), np.asarray(m.triangles)
@@ -60,10 +61,18 @@ def _sphere(cx, cy, cz, r):
 # Per-category colour boxes (hue, saturation, value) and favourite patterns.
 WOOD = ((0.05, 0.11), (0.35, 0.7), (0.35, 0.75))
 PALETTE = {
-    "wall": ((0.0, 1.0), (0.05, 0.3), (0.7, 0.95)), "floor": WOOD, "ceiling": ((0.0, 1.0), (0.0, 0.1), (0.85, 1.0)),
-    "rug": ((0.0, 1.0), (0.4, 0.8), (0.4, 0.8)), "table": WOOD, "chair": ((0.0, 1.0), (0.3, 0.8), (0.3, 0.8)),
-    "sofa": ((0.0, 1.0), (0.4, 0.9), (0.3, 0.8)), "cabinet": WOOD, "box": ((0.05, 0.15), (0.3, 0.6), (0.5, 0.8)),
-    "lamp": ((0.0, 1.0), (0.1, 0.5), (0.7, 1.0)), "bookshelf": WOOD, "tv": ((0.0, 1.0), (0.0, 0.2), (0.05, 0.25)),
+    "wall": ((0.0, 1.0), (0.05, 0.3), (0.7, 0.95)),
+    "floor": WOOD,
+    "ceiling": ((0.0, 1.0), (0.0, 0.1), (0.85, 1.0)),
+    "rug": ((0.0, 1.0), (0.4, 0.8), (0.4, 0.8)),
+    "table": WOOD,
+    "chair": ((0.0, 1.0), (0.3, 0.8), (0.3, 0.8)),
+    "sofa": ((0.0, 1.0), (0.4, 0.9), (0.3, 0.8)),
+    "cabinet": WOOD,
+    "box": ((0.05, 0.15), (0.3, 0.6), (0.5, 0.8)),
+    "lamp": ((0.0, 1.0), (0.1, 0.5), (0.7, 1.0)),
+    "bookshelf": WOOD,
+    "tv": ((0.0, 1.0), (0.0, 0.2), (0.05, 0.25)),
     "plant": ((0.22, 0.4), (0.5, 0.9), (0.3, 0.7)),
 }
 
@@ -79,12 +88,15 @@ def _shape(rng: np.random.Generator, category: str, on_top: bool = False) -> tup
     if category == "chair":
         w, d, s = u(0.4, 0.5), u(0.4, 0.5), u(0.42, 0.48)
         legs = [_box(x, y, 0, 0.04, 0.04, s - 0.05) for x in (0.02, w - 0.06) for y in (0.02, d - 0.06)]
-        return [_box(0, 0, s - 0.05, w, d, 0.05), _box(0, 0, s, w, 0.05, u(0.4, 0.5))] + legs, \
-            np.array([w, d, s + 0.5])
+        return [_box(0, 0, s - 0.05, w, d, 0.05), _box(0, 0, s, w, 0.05, u(0.4, 0.5))] + legs, np.array([w, d, s + 0.5])
     if category == "sofa":
         w, d, b = u(1.5, 2.2), u(0.8, 0.95), u(0.38, 0.45)
-        return [_box(0, 0, 0, w, d, b), _box(0, 0, b, w, 0.2, u(0.35, 0.45)),
-                _box(0, 0.2, b, 0.2, d - 0.2, 0.2), _box(w - 0.2, 0.2, b, 0.2, d - 0.2, 0.2)], np.array([w, d, b + 0.45])
+        return [
+            _box(0, 0, 0, w, d, b),
+            _box(0, 0, b, w, 0.2, u(0.35, 0.45)),
+            _box(0, 0.2, b, 0.2, d - 0.2, 0.2),
+            _box(w - 0.2, 0.2, b, 0.2, d - 0.2, 0.2),
+        ], np.array([w, d, b + 0.45])
     if category == "cabinet":
         w, d, h = u(0.5, 1.2), u(0.4, 0.6), u(0.6, 1.1)
         return [_box(0, 0, 0, w, d, h)], np.array([w, d, h])
@@ -101,15 +113,23 @@ def _shape(rng: np.random.Generator, category: str, on_top: bool = False) -> tup
     if category == "lamp":
         s = u(0.25, 0.35) if on_top else u(0.7, 1.0)  # a table lamp or a floor lamp
         r, pole = 0.2 * s, 1.5 * s
-        return [_cylinder(r, r, 0, 0.7 * r, 0.03), _cylinder(r, r, 0.03, 0.015, pole),
-                _cylinder(r, r, pole, r, 0.25 * s + 0.05)], np.array([2 * r, 2 * r, pole + 0.25 * s + 0.05])
+        return [
+            _cylinder(r, r, 0, 0.7 * r, 0.03),
+            _cylinder(r, r, 0.03, 0.015, pole),
+            _cylinder(r, r, pole, r, 0.25 * s + 0.05),
+        ], np.array([2 * r, 2 * r, pole + 0.25 * s + 0.05])
     if category == "tv":
         w, h = u(0.6, 1.2), u(0.4, 0.7)
-        return [_box(0.15 * w, 0.02, 0, 0.7 * w, 0.15, 0.03), _box(0.45 * w, 0.06, 0.03, 0.1 * w, 0.04, 0.08),
-                _box(0, 0.04, 0.11, w, 0.06, h)], np.array([w, 0.19, h + 0.11])
+        return [
+            _box(0.15 * w, 0.02, 0, 0.7 * w, 0.15, 0.03),
+            _box(0.45 * w, 0.06, 0.03, 0.1 * w, 0.04, 0.08),
+            _box(0, 0.04, 0.11, w, 0.06, h),
+        ], np.array([w, 0.19, h + 0.11])
     if category == "plant":
         r, pot = (u(0.05, 0.09), u(0.08, 0.15)) if on_top else (u(0.1, 0.2), u(0.15, 0.4))
-        return [_cylinder(r, r, 0, r, pot), _sphere(r, r, pot + 1.3 * r, 1.6 * r)], np.array([2 * r, 2 * r, pot + 2.9 * r])
+        return [_cylinder(r, r, 0, r, pot), _sphere(r, r, pot + 1.3 * r, 1.6 * r)], np.array(
+            [2 * r, 2 * r, pot + 2.9 * r]
+        )
     raise ValueError(category)
 
 
@@ -129,8 +149,9 @@ def _overlaps(a: np.ndarray, b: np.ndarray, margin: float = GAP) -> bool:
     return not (a[2] + margin <= b[0] or b[2] + margin <= a[0] or a[3] + margin <= b[1] or b[3] + margin <= a[1])
 
 
-def _place(inst: Instance, rng: np.random.Generator, parts: list, size: np.ndarray, center: np.ndarray,
-           z0: float, angle: float) -> None:
+def _place(
+    inst: Instance, rng: np.random.Generator, parts: list, size: np.ndarray, center: np.ndarray, z0: float, angle: float
+) -> None:
     """Rotate the parts about the footprint centre by `angle`, move to `center` at height z0; all
     parts of one call share one texture (one piece of furniture is made of one material)."""
     R = _yaw(angle)
@@ -154,14 +175,25 @@ def generate_room(rng: np.random.Generator) -> Room:
     instances = [Instance(name, sid) for name, sid in stuff_id.items()]
     wall, floor, ceiling, rug = instances
     t = 0.1  # shell thickness, outside the interior
-    for x0, y0, w, d in ((-hx - t, -hy - t, t, 2 * hy + 2 * t), (hx, -hy - t, t, 2 * hy + 2 * t),
-                         (-hx, -hy - t, 2 * hx, t), (-hx, hy, 2 * hx, t)):
+    for x0, y0, w, d in (
+        (-hx - t, -hy - t, t, 2 * hy + 2 * t),
+        (hx, -hy - t, t, 2 * hy + 2 * t),
+        (-hx, -hy - t, 2 * hx, t),
+        (-hx, hy, 2 * hx, t),
+    ):
         _place(wall, rng, [_box(x0, y0, 0, w, d, hz)], np.zeros(3), np.zeros(2), 0.0, 0.0)
     _place(floor, rng, [_box(-hx, -hy, -t, 2 * hx, 2 * hy, t)], np.zeros(3), np.zeros(2), 0.0, 0.0)
     _place(ceiling, rng, [_box(-hx, -hy, hz, 2 * hx, 2 * hy, t)], np.zeros(3), np.zeros(2), 0.0, 0.0)
     rw, rd = rng.uniform(1.4, 2.4), rng.uniform(1.2, 2.0)
-    _place(rug, rng, [_box(0, 0, 0, rw, rd, 0.01)], np.array([rw, rd, 0.01]), rng.uniform(-0.3, 0.3, 2), 0.0,
-           rng.uniform(-0.3, 0.3))
+    _place(
+        rug,
+        rng,
+        [_box(0, 0, 0, rw, rd, 0.01)],
+        np.array([rw, rd, 0.01]),
+        rng.uniform(-0.3, 0.3, 2),
+        0.0,
+        rng.uniform(-0.3, 0.3),
+    )
 
     counts: dict[str, int] = {}
 
@@ -180,8 +212,12 @@ def generate_room(rng: np.random.Generator) -> Room:
                 angle = (0.0, np.pi / 2, np.pi, -np.pi / 2)[side] + rng.normal(0, 0.03)
                 g = rng.uniform(0.02, 0.1) + size[1] / 2
                 along = rng.uniform(-1, 1)
-                center = ((along * (hx - size[0] / 2), -hy + g), (hx - g, along * (hy - size[0] / 2)),
-                          (along * (hx - size[0] / 2), hy - g), (-hx + g, along * (hy - size[0] / 2)))[side]
+                center = (
+                    (along * (hx - size[0] / 2), -hy + g),
+                    (hx - g, along * (hy - size[0] / 2)),
+                    (along * (hx - size[0] / 2), hy - g),
+                    (-hx + g, along * (hy - size[0] / 2)),
+                )[side]
             else:
                 angle = rng.uniform(-np.pi, np.pi)
                 center = (rng.uniform(-hx, hx), rng.uniform(-hy, hy))
@@ -204,12 +240,17 @@ def generate_room(rng: np.random.Generator) -> Room:
                 sparts, ssize = _shape(rng, small, on_top=True)
                 R = _yaw(angle)
                 for _t in range(20):
-                    local = (rng.uniform(-0.5, 0.5, 2) * np.maximum(size[:2] - ssize[:2], 0))
+                    local = rng.uniform(-0.5, 0.5, 2) * np.maximum(size[:2] - ssize[:2], 0)
                     c = center + (R[:2, :2] @ local)
                     a = angle + rng.normal(0, 0.2)
                     sfp = _footprint(c, ssize, a)
-                    if sfp[0] >= fp[0] and sfp[1] >= fp[1] and sfp[2] <= fp[2] and sfp[3] <= fp[3] \
-                            and not any(_overlaps(sfp, q, 0.01) for q in tops):
+                    if (
+                        sfp[0] >= fp[0]
+                        and sfp[1] >= fp[1]
+                        and sfp[2] <= fp[2]
+                        and sfp[3] <= fp[3]
+                        and not any(_overlaps(sfp, q, 0.01) for q in tops)
+                    ):
                         tops.append(sfp)
                         sinst = new_thing(small)
                         _place(sinst, rng, sparts, ssize, c, size[2], a)

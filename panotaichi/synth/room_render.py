@@ -37,8 +37,9 @@ class RoomRenderer:
         self._tri_surface = np.concatenate(tri_surface)
         self._textures = TextureTable.stack(textures)
         self._segment = np.array([inst.segment_id for inst in room.instances], dtype=np.int32)
-        self.segments = {inst.segment_id: Segment(inst.segment_id, CATEGORY_BY_NAME[inst.category].id)
-                         for inst in room.instances}
+        self.segments = {
+            inst.segment_id: Segment(inst.segment_id, CATEGORY_BY_NAME[inst.category].id) for inst in room.instances
+        }
         self.caster = Raycaster(scene, intr)
 
     def render(self, c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -50,8 +51,13 @@ class RoomRenderer:
         surface = self._tri_surface[self._tri_offset[geom] + hits.triangle.reshape(-1)[valid]]
         pts = hits.points.reshape(-1, 3)[valid]
         rgb = np.zeros((H * W, 3))
-        rgb[valid] = shade(albedo(self._textures, surface, pts), pts, hits.normal.reshape(-1, 3)[valid],
-                           hits.view.reshape(-1, 3)[valid], self.room.light)
+        rgb[valid] = shade(
+            albedo(self._textures, surface, pts),
+            pts,
+            hits.normal.reshape(-1, 3)[valid],
+            hits.view.reshape(-1, 3)[valid],
+            self.room.light,
+        )
         ids = np.zeros(H * W, dtype=np.int32)
         ids[valid] = self._segment[geom]
         color = np.round(rgb * 255).astype(np.uint8).reshape(H, W, 3)

@@ -49,8 +49,13 @@ def _hsv(h: float, s: float, v: float) -> np.ndarray:
     return np.array([(v, t, p), (q, v, p), (p, v, t), (p, q, v), (t, p, v), (v, p, q)][i])
 
 
-def random_texture(rng: np.random.Generator, hue: tuple[float, float], sat: tuple[float, float],
-                   val: tuple[float, float], pattern: str | None = None) -> TextureTable:
+def random_texture(
+    rng: np.random.Generator,
+    hue: tuple[float, float],
+    sat: tuple[float, float],
+    val: tuple[float, float],
+    pattern: str | None = None,
+) -> TextureTable:
     """One surface's texture: a base colour drawn in the HSV box, a contrasting second colour."""
     h = rng.uniform(*hue) % 1.0
     base = _hsv(h, rng.uniform(*sat), rng.uniform(*val))
@@ -61,10 +66,16 @@ def random_texture(rng: np.random.Generator, hue: tuple[float, float], sat: tupl
     dirs = rng.normal(size=(N_WAVES, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     return TextureTable(
-        base=base[None], alt=alt[None], pattern=np.array([kind]), period=np.array([rng.uniform(0.08, 0.4)]),
-        axis=(axis / np.linalg.norm(axis))[None], offset=rng.uniform(0, 1, size=(1, 3)),
-        waves=(dirs * freq[:, None])[None], phases=rng.uniform(0, 2 * np.pi, size=(1, N_WAVES)),
-        noise_amp=np.array([rng.uniform(0.15, 0.3)]), pattern_amp=np.array([rng.uniform(0.2, 0.4)]),
+        base=base[None],
+        alt=alt[None],
+        pattern=np.array([kind]),
+        period=np.array([rng.uniform(0.08, 0.4)]),
+        axis=(axis / np.linalg.norm(axis))[None],
+        offset=rng.uniform(0, 1, size=(1, 3)),
+        waves=(dirs * freq[:, None])[None],
+        phases=rng.uniform(0, 2 * np.pi, size=(1, N_WAVES)),
+        noise_amp=np.array([rng.uniform(0.15, 0.3)]),
+        pattern_amp=np.array([rng.uniform(0.2, 0.4)]),
     )
 
 
@@ -97,8 +108,9 @@ def albedo(tex: TextureTable, surface: np.ndarray, points: np.ndarray) -> np.nda
     return out
 
 
-def shade(albedo_rgb: np.ndarray, points: np.ndarray, normals: np.ndarray, view: np.ndarray,
-          light: np.ndarray) -> np.ndarray:
+def shade(
+    albedo_rgb: np.ndarray, points: np.ndarray, normals: np.ndarray, view: np.ndarray, light: np.ndarray
+) -> np.ndarray:
     """Lambertian shading under one point light plus ambient; view-independent, so photometrically
     consistent across frames. albedo_rgb, points, normals, view (N,3); light (3,) -> (N,3) in [0,1]."""
     n = normals.astype(np.float64)

@@ -111,7 +111,7 @@ class FakeLifter:
     def render_panoptic(self, pose):
         H, W = self.K.height, self.K.width
         ids = np.ones((H, W), np.int32)
-        ids[:, W // 2:] = 2
+        ids[:, W // 2 :] = 2
         return ids, {1: Segment(1, self.cats[0]), 2: Segment(2, self.cats[-1])}
 
     def state_dict(self) -> dict:

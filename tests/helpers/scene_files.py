@@ -61,8 +61,21 @@ def write_replica(root, frames, cam_params=True):
         _png(root / "results" / f"depth{i:06d}.png", np.round(d * 6553.5).astype(np.uint16))
     (root / "traj.txt").write_text("".join(" ".join(f"{v:.17g}" for v in T.ravel()) + "\n" for _, _, T in frames))
     if cam_params:
-        (root / "cam_params.json").write_text(json.dumps({"camera": {
-            "w": K.width, "h": K.height, "fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy, "scale": 6553.5}}))
+        (root / "cam_params.json").write_text(
+            json.dumps(
+                {
+                    "camera": {
+                        "w": K.width,
+                        "h": K.height,
+                        "fx": K.fx,
+                        "fy": K.fy,
+                        "cx": K.cx,
+                        "cy": K.cy,
+                        "scale": 6553.5,
+                    }
+                }
+            )
+        )
     return root
 
 
@@ -118,7 +131,7 @@ def write_labels(root, names, sub="panoptic_gt", size=(W, H)):
     for name in names:
         ids = np.zeros((size[1], size[0]), np.int32)
         ids[:, : size[0] // 2] = 1
-        ids[:, size[0] // 2:] = 7
+        ids[:, size[0] // 2 :] = 7
         w.write(name, ids, {1: Segment(1, 1), 7: Segment(7, 5)})
     w.close()
 
