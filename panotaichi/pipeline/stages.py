@@ -199,44 +199,11 @@ class RecordingStage:
     def process(self, frame: Frame) -> Frame:
         t0 = time.perf_counter()
         pose = frame.results.pose
-        color = depth = panoptic = None
-        scalars = {}
-        if frame.index % self.renders_every == 0:
-            out = self.core.render(pose, layers="color")
-            color, depth = np.clip(to_numpy(out.color), 0.0, 1.0), to_numpy(out.depth)
-            scalars["quality/psnr"] = psnr(color, frame.color.astype(np.float32) / 255.0)
-            scalars["quality/depth_l1_cm"] = depth_l1(depth, frame.depth) * 100
-            if self.lifter is not None:
-                panoptic = self.lifter.render_panoptic(pose)
-        tr, mp = frame.results.track, frame.results.map
-        if tr is not None:
-            scalars["tracking/loss"] = tr.loss
-            scalars["tracking/iterations"] = tr.iterations
-        if mp is not None:
-            scalars["map/gaussians"] = mp.n_gaussians
-            scalars["mapping/loss"] = mp.loss
-        events = frame.results.events
-        if self._last is not None and frame.index > self._last + 1:
-            events.append(("warning", f"frames {self._last + 1}..{frame.index - 1} skipped (unreadable)"))
-        self._last = frame.index
-        lift = frame.results.lift
-        if lift is not None:
-            scalars["lifting/loss"] = lift.loss
-        for st, s in frame.results.seconds.items():
-            self.seconds.setdefault(st, []).append(s)
-            scalars[f"time/{st}_ms"] = s * 1000.0
-        if frame.pose_gt is not None:
-            # Over the frames of this process with ground truth (a resumed run's pairs start here).
-            self.ate_pairs.append((pose[:3, 3], np.asarray(frame.pose_gt)[:3, 3]))
-            if len(self.ate_pairs) >= 3:
-                est, gt = (np.array(x) for x in zip(*self.ate_pairs))
-                self.ate_cm = ate_rmse(est, gt) * 100.0
-                scalars["ate/ate_rmse_cm"] = self.ate_cm
-        points = None
-        if self.map_points_every and frame.index % self.map_points_every == 0:
-            snap = self.core.gmap.snapshot()
-            step = max(1, -(-len(snap.means) // self.map_points_max))  # every step-th, at most the cap
-            points = (to_numpy(snap.means[::step]), to_numpy(snap.colors[::step]))
+        scalars: dict[str, float] = {}
+        color, depth, panoptic = self._renders(frame, pose, scalars)
+        self._stage_scalars(frame, scalars)
+        self._note_gaps(frame)
+        self._online_ate(frame, pose, scalars)
         if self.recorder is not None:
             self.recorder.log_frame(
                 FrameLog(
@@ -250,19 +217,76 @@ class RecordingStage:
                     pseudo_labels=frame.pseudo_labels,
                     pose_gt=frame.pose_gt,
                     scalars=scalars,
-                    events=events,
-                    map_points=points,
+                    events=frame.results.events,
+                    map_points=self._map_points(frame),
                 )
             )
         if self.mcap is not None:
             self.mcap.write_frame(frame.timestamp, frame.color, frame.depth, pose, color)
         self.trajectory.append(frame, pose)  # last: a frame in trajectory.txt is in the recording too
-        if self.progress is not None:
-            post = {"loss": f"{tr.loss:.4f}" if tr is not None else "-"}
-            if self.ate_cm is not None:
-                post["ATE"] = f"{self.ate_cm:.2f}cm"
-            self.progress.set_postfix(post, refresh=False)
-            self.progress.update(1)
+        self._advance_progress(frame)
         # The runner times a stage after it returns; this one's own time only goes to metrics.json.
         self.seconds.setdefault(self.name, []).append(time.perf_counter() - t0)
         return frame
+
+    def _renders(self, frame: Frame, pose: np.ndarray, scalars: dict):
+        """(colour (H,W,3) in [0,1], depth (H,W), panoptic or None) of the map at `pose` on every
+        renders_every-th frame, with their PSNR and depth L1 in scalars; else three Nones."""
+        if frame.index % self.renders_every != 0:
+            return None, None, None
+        out = self.core.render(pose, layers="color")
+        color, depth = np.clip(to_numpy(out.color), 0.0, 1.0), to_numpy(out.depth)
+        scalars["quality/psnr"] = psnr(color, frame.color.astype(np.float32) / 255.0)
+        scalars["quality/depth_l1_cm"] = depth_l1(depth, frame.depth) * 100
+        panoptic = self.lifter.render_panoptic(pose) if self.lifter is not None else None
+        return color, depth, panoptic
+
+    def _stage_scalars(self, frame: Frame, scalars: dict) -> None:
+        """The stages' losses, the map's size and the stage times (also kept for metrics.json)."""
+        tr, mp, lift = frame.results.track, frame.results.map, frame.results.lift
+        if tr is not None:
+            scalars["tracking/loss"] = tr.loss
+            scalars["tracking/iterations"] = tr.iterations
+        if mp is not None:
+            scalars["map/gaussians"] = mp.n_gaussians
+            scalars["mapping/loss"] = mp.loss
+        if lift is not None:
+            scalars["lifting/loss"] = lift.loss
+        for st, s in frame.results.seconds.items():
+            self.seconds.setdefault(st, []).append(s)
+            scalars[f"time/{st}_ms"] = s * 1000.0
+
+    def _note_gaps(self, frame: Frame) -> None:
+        """A warning event for the frames the reader skipped before this one."""
+        if self._last is not None and frame.index > self._last + 1:
+            frame.results.events.append(("warning", f"frames {self._last + 1}..{frame.index - 1} skipped (unreadable)"))
+        self._last = frame.index
+
+    def _online_ate(self, frame: Frame, pose: np.ndarray, scalars: dict) -> None:
+        """ATE over the frames of this process with ground truth (a resumed run's pairs start here)."""
+        if frame.pose_gt is None:
+            return
+        self.ate_pairs.append((pose[:3, 3], np.asarray(frame.pose_gt)[:3, 3]))
+        if len(self.ate_pairs) >= 3:
+            est, gt = (np.array(x) for x in zip(*self.ate_pairs))
+            self.ate_cm = ate_rmse(est, gt) * 100.0
+            scalars["ate/ate_rmse_cm"] = self.ate_cm
+
+    def _map_points(self, frame: Frame):
+        """(centres (M,3), colours (M,3)) of at most map_points_max Gaussians every map_points_every-th
+        frame, else None."""
+        if not self.map_points_every or frame.index % self.map_points_every != 0:
+            return None
+        snap = self.core.gmap.snapshot()
+        step = max(1, -(-len(snap.means) // self.map_points_max))  # every step-th, at most the cap
+        return to_numpy(snap.means[::step]), to_numpy(snap.colors[::step])
+
+    def _advance_progress(self, frame: Frame) -> None:
+        if self.progress is None:
+            return
+        tr = frame.results.track
+        post = {"loss": f"{tr.loss:.4f}" if tr is not None else "-"}
+        if self.ate_cm is not None:
+            post["ATE"] = f"{self.ate_cm:.2f}cm"
+        self.progress.set_postfix(post, refresh=False)
+        self.progress.update(1)
