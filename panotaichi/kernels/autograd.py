@@ -18,7 +18,28 @@ import torch
 
 from panotaichi import backend
 from panotaichi.kernels.binning import bin_pairs, chunk_counts
-from panotaichi.kernels.config import BSTATE, FSTATE, GDATA, GOUT, LAYERS, NEAR, NOT_STOPPED, TILE, KernelConfig
+from panotaichi.kernels.config import (
+    BSTATE,
+    F_ALPHA,
+    F_C0,
+    F_C2,
+    F_DEPTH,
+    F_T,
+    FSTATE,
+    GDATA,
+    GOUT,
+    LAYERS,
+    NEAR,
+    NOT_STOPPED,
+    O_DC0,
+    O_DC2,
+    O_DOPACITY,
+    O_DR2D,
+    O_DU,
+    O_DV,
+    TILE,
+    KernelConfig,
+)
 from panotaichi.kernels.project import cull_factor, project_kernels
 from panotaichi.kernels.rasterize import cpu_schedule, raster_kernels
 from panotaichi.types import RenderOutput
@@ -99,7 +120,7 @@ def _backward_job(cfg: KernelConfig, means, radius, k4, width, height, saved, st
     g_alpha (L,H,W). Returns (g_means (N,3), g_radius (L,N), g_out (L,N,GOUT))."""
     sorted_gdata, rect, tile_start, pairs, sched = saved
     # The CPU path keeps per-pixel scratch; the GPU path keeps it in registers.
-    scratch = state[..., 0].numel() if not cfg.gpu else 1
+    scratch = state[..., F_T].numel() if not cfg.gpu else 1
     bstate = torch.empty(scratch, BSTATE, dtype=means.dtype, device=means.device)
     if g_depth is None:
         g_depth = torch.zeros(1, 1, dtype=means.dtype, device=means.device)
@@ -134,8 +155,8 @@ def _k_grad(means, radius, g_out):
     z = means[:, 2]
     ok = z > NEAR
     iz = torch.where(ok, 1.0 / torch.where(ok, z, torch.ones_like(z)), torch.zeros_like(z))
-    gu, gv = g_out[..., 0].sum(0), g_out[..., 1].sum(0)
-    gr = (g_out[..., 3] * radius * iz).sum() * 0.5
+    gu, gv = g_out[..., O_DU].sum(0), g_out[..., O_DV].sum(0)
+    gr = (g_out[..., O_DR2D] * radius * iz).sum() * 0.5
     gk = torch.zeros(3, 3, dtype=means.dtype, device=means.device)
     gk[0, 0] = (gu * means[:, 0] * iz).sum() + gr
     gk[1, 1] = (gv * means[:, 1] * iz).sum() + gr
@@ -144,10 +165,28 @@ def _k_grad(means, radius, g_out):
     return gk
 
 
+# What each field of RenderOutput is: its layer, and its part of the forward state (FSTATE).
+_FIELDS = (
+    ("color", "color", slice(F_C0, F_C2 + 1)),
+    ("depth", "color", F_DEPTH),
+    ("alpha", "color", F_ALPHA),
+    ("semantic", "semantic", slice(F_C0, F_C2 + 1)),
+    ("semantic_alpha", "semantic", F_ALPHA),
+)
+_N_ARGS = 4  # _Render's inputs before the tensors: cfg, width, height, tiles
+
+
+def _outputs(cfg: KernelConfig) -> list[tuple[str, int, slice | int]]:
+    """(field, layer slot, state part) of the fields a call renders, in RenderOutput order; slot 0
+    is the colour layer when it is rendered, the last slot the semantic layer."""
+    slot, on = {"color": 0, "semantic": int(cfg.color)}, {"color": cfg.color, "semantic": cfg.semantic}
+    return [(name, slot[layer], part) for name, layer, part in _FIELDS if on[layer]]
+
+
 class _Render(torch.autograd.Function):
     """Inputs after ctx: cfg, width, height, the tile mask (or None), then the eight tensors of
-    `render` (None allowed for a layer that is not rendered). Outputs: the rendered fields only,
-    in RenderOutput order."""
+    `render` (None allowed for a layer that is not rendered). Outputs: the rendered fields only
+    (`_outputs`), in RenderOutput order."""
 
     @staticmethod
     def forward(ctx, cfg, width, height, tiles, means, rgb, radius, opacity, sem, sem_radius, sem_opacity, K):
@@ -169,19 +208,24 @@ class _Render(torch.autograd.Function):
             None if t is None else t.dtype for t in (means, rgb, radius, opacity, sem, sem_radius, sem_opacity, K)
         ]
         ctx.save_for_backward(means_d, radius_l, state)
-        outs = []
-        for l in range(len(layers)):
-            outs += [state[l, ..., 1:4].contiguous(), state[l, ..., 4].contiguous()]
-        if cfg.color:
-            outs.insert(1, state[0, ..., 5].contiguous())
-        return tuple(outs)
+        return tuple(state[slot, ..., part].contiguous() for _, slot, part in _outputs(cfg))
 
     @staticmethod
     def backward(ctx, *grads):
         cfg = ctx.cfg
         means, radius_l, state = ctx.saved_tensors
-        grads = [g.to(means.dtype) for g in grads]
-        g_depth = grads.pop(1) if cfg.color else None
+        n_layers, height, width = state.shape[:3]
+        g_vals = means.new_zeros(n_layers, height, width, 3)
+        g_alpha = means.new_zeros(n_layers, height, width)
+        g_depth = None
+        for (name, slot, _), g in zip(_outputs(cfg), grads):
+            g = g.to(means.dtype)
+            if name == "depth":
+                g_depth = g.contiguous()
+            elif name.endswith("alpha"):
+                g_alpha[slot] = g
+            else:
+                g_vals[slot] = g
         g_means, g_radius, g_out = backend.launch(
             _backward_job,
             cfg,
@@ -191,22 +235,22 @@ class _Render(torch.autograd.Function):
             *ctx.size,
             ctx.saved,
             state,
-            torch.stack(grads[0::2]).contiguous(),
-            g_depth if g_depth is None else g_depth.contiguous(),
-            torch.stack(grads[1::2]).contiguous(),
+            g_vals,
+            g_depth,
+            g_alpha,
         )
-        g_v, g_opac = g_out[..., 5:8], g_out[..., 4]
+        g_v, g_opac = g_out[..., O_DC0 : O_DC2 + 1], g_out[..., O_DOPACITY]
         res = [None] * 8  # means, rgb, radius, opacity, sem, sem_radius, sem_opacity, K
         res[0] = g_means
         if cfg.color:
             res[1:4] = [g_v[0], g_radius[0], g_opac[0]]
         if cfg.semantic:
             res[4:7] = [g_v[-1], g_radius[-1], g_opac[-1]]
-        need = ctx.needs_input_grad[4:]
+        need = ctx.needs_input_grad[_N_ARGS:]
         if need[7]:
             res[7] = _k_grad(means, radius_l, g_out)
         res = [r.to(d) if (r is not None and n) else None for r, d, n in zip(res, ctx.dtypes, need)]
-        return (None, None, None, None, *res)
+        return (None,) * _N_ARGS + tuple(res)
 
 
 def _check(means_cam, per_gaussian: dict, K, width, height, tile) -> None:
@@ -317,11 +361,8 @@ def render(
         grad_appearance=need_app,
         tile=int(tile),
     )
-    outs = list(
-        _Render.apply(
-            cfg, int(width), int(height), tiles, means_cam, rgb, radius, opacity, sem, sem_radius, sem_opacity, K
-        )
+    outs = _Render.apply(
+        cfg, int(width), int(height), tiles, means_cam, rgb, radius, opacity, sem, sem_radius, sem_opacity, K
     )
-    c = outs[:3] if color else [None] * 3
-    s = outs[-2:] if semantic else [None] * 2
-    return RenderOutput(*c, *s)
+    rendered = {name: out for (name, _, _), out in zip(_outputs(cfg), outs)}
+    return RenderOutput(*(rendered.get(name) for name in RenderOutput._fields))

@@ -28,6 +28,12 @@ GDATA = 9  # per layer and Gaussian: u, v, z, r2d, cull, opacity, value0..2
 GOUT = 8  # per layer and Gaussian, screen-space grads: du, dv, dz, dr2d, dopacity, dvalue0..2
 FSTATE = 7  # per layer and pixel, forward: T, value0..2, alpha, depth, last
 BSTATE = 8  # per layer and pixel, backward: T, suffix, dvalue0..2, dalpha, ddepth, last
+# Their slots by name; the kernels index the records with these (compile-time ints).
+G_U, G_V, G_Z, G_R2D, G_CULL, G_OPACITY, G_C0, G_C1, G_C2 = range(GDATA)
+O_DU, O_DV, O_DZ, O_DR2D, O_DOPACITY, O_DC0, O_DC1, O_DC2 = range(GOUT)
+F_T, F_C0, F_C1, F_C2, F_ALPHA, F_DEPTH, F_LAST = range(FSTATE)
+B_T, B_SUFFIX, B_DC0, B_DC1, B_DC2, B_DALPHA, B_DDEPTH, B_LAST = range(BSTATE)
+R_X0, R_Y0, R_X1, R_Y1 = range(4)  # a Gaussian's tiles: [x0, x1) x [y0, y1) in tile units
 # "last" is the tile-local index of the Gaussian a pixel stopped before, stored as a float (exact
 # below 2^24); NOT_STOPPED marks a pixel that never stopped. Tiles may hold fewer pairs than this.
 NOT_STOPPED = float(2**24)

@@ -27,6 +27,37 @@ import functools
 import taichi as ti
 
 from panotaichi.kernels.config import (
+    B_DALPHA,
+    B_DC0,
+    B_DC1,
+    B_DC2,
+    B_DDEPTH,
+    B_LAST,
+    B_SUFFIX,
+    B_T,
+    F_LAST,
+    F_T,
+    G_C0,
+    G_C1,
+    G_C2,
+    G_CULL,
+    G_OPACITY,
+    G_R2D,
+    G_U,
+    G_V,
+    G_Z,
+    O_DC0,
+    O_DC1,
+    O_DC2,
+    O_DOPACITY,
+    O_DR2D,
+    O_DU,
+    O_DV,
+    O_DZ,
+    R_X0,
+    R_X1,
+    R_Y0,
+    R_Y1,
     ALPHA_MAX,
     ALPHA_MIN,
     BSTATE,
@@ -134,7 +165,7 @@ def raster_kernels(cfg: KernelConfig):
     @ti.func
     def touches_rows(gd, y0, y1):
         """A Gaussian's culling box may reach rows [y0, y1) (a superset of `_row_span`'s)."""
-        return gd[4] > 0 and gd[1] - gd[4] < y1 and gd[1] + gd[4] > y0 - 1
+        return gd[G_CULL] > 0 and gd[G_V] - gd[G_CULL] < y1 and gd[G_V] + gd[G_CULL] > y0 - 1
 
     @ti.func
     def pixel_of(idx, tiles_x):
@@ -151,7 +182,7 @@ def raster_kernels(cfg: KernelConfig):
     def contrib(gd):
         """What a Gaussian adds to a pixel's forward state per unit weight a*T: its values,
         1 to alpha, z to depth (T and last are updated separately)."""
-        return ti.Vector([0.0, gd[6], gd[7], gd[8], 1.0, gd[2], 0.0], dt=real)
+        return ti.Vector([0.0, gd[G_C0], gd[G_C1], gd[G_C2], 1.0, gd[G_Z], 0.0], dt=real)
 
     @ti.kernel
     def forward(
@@ -182,10 +213,10 @@ def raster_kernels(cfg: KernelConfig):
                         kl = ti.cast(k - start, real)
                         gd = gdata[lay, k]
                         if touches_rows(gd, y0, y1):
-                            u, v, o = gd[0], gd[1], gd[5]
+                            u, v, o = gd[G_U], gd[G_V], gd[G_OPACITY]
                             add = contrib(gd)
                             inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey, qy, m = _box(
-                                x0, x1, y0, y1, u, v, gd[4], gd[3]
+                                x0, x1, y0, y1, u, v, gd[G_CULL], gd[G_R2D]
                             )
                             for py in range(ry0, ry1 + 1):
                                 ex, qx = ex0, qx0
@@ -195,14 +226,14 @@ def raster_kernels(cfg: KernelConfig):
                                     a = ti.min(ALPHA_MAX, o * e)
                                     if a >= ALPHA_MIN:
                                         st = state[row + px]
-                                        if kl < st[6]:
-                                            tn = st[0] * (1.0 - a)
+                                        if kl < st[F_LAST]:
+                                            tn = st[F_T] * (1.0 - a)
                                             if tn < T_MIN:
-                                                st[6] = kl
+                                                st[F_LAST] = kl
                                                 n_open -= 1
                                             else:
-                                                st += (a * st[0]) * add
-                                                st[0] = tn
+                                                st += (a * st[F_T]) * add
+                                                st[F_T] = tn
                                             state[row + px] = st
                                 ey, qy = ey * qy, qy * m
                         k += 1
@@ -216,61 +247,64 @@ def raster_kernels(cfg: KernelConfig):
                         st = fresh_state()
                         for k in range(start, tile_start[t + 1]):
                             gd = gdata[l, k]
-                            if gd[4] > 0:
-                                inv = 0.5 / (gd[3] * gd[3])
-                                a = ti.min(ALPHA_MAX, gd[5] * ti.exp(-((px - gd[0]) ** 2 + (py - gd[1]) ** 2) * inv))
+                            if gd[G_CULL] > 0:
+                                inv = 0.5 / (gd[G_R2D] * gd[G_R2D])
+                                a = ti.min(
+                                    ALPHA_MAX,
+                                    gd[G_OPACITY] * ti.exp(-((px - gd[G_U]) ** 2 + (py - gd[G_V]) ** 2) * inv),
+                                )
                                 if a >= ALPHA_MIN:
-                                    tn = st[0] * (1.0 - a)
+                                    tn = st[F_T] * (1.0 - a)
                                     if tn < T_MIN:
-                                        st[6] = ti.cast(k - start, real)
+                                        st[F_LAST] = ti.cast(k - start, real)
                                         break
-                                    st += (a * st[0]) * contrib(gd)
-                                    st[0] = tn
+                                    st += (a * st[F_T]) * contrib(gd)
+                                    st[F_T] = tn
                         state[(l * height + py) * width + px] = st
 
     def live_grads(l):
         """The g_out components layer slot l can make nonzero: du, dv, dr2d always; dz where the
         layer renders depth; do and the values with appearance gradients. A float atomic add is
         a compare-and-swap loop on the CPU, so the others (zero) are not added."""
-        comps = [0, 1, 3] + ([2] if l == 0 and has_depth else [])
-        return comps + ([4, 5, 6, 7] if appearance else [])
+        comps = [O_DU, O_DV, O_DR2D] + ([O_DZ] if l == 0 and has_depth else [])
+        return comps + ([O_DOPACITY, O_DC0, O_DC1, O_DC2] if appearance else [])
 
     @ti.func
     def pair_grad(bs, gd, e, oe, a, dx, dy, acc, depth: ti.template()):
         """One pair's backward: updates the pixel state bs (T, suffix) and the Gaussian's
         gradient record acc (du, dv, dz, dr2d, do, dc0..2). a = min(0.99, oe), oe = o e.
-        acc[0], acc[1], acc[3] collect the geometric terms without their per-Gaussian factors
+        acc[O_DU], acc[O_DV], acc[O_DR2D] collect the geometric terms without their per-Gaussian factors
         2 inv and 2 inv / r2d, which `finish` applies once per record, not once per pair.
         depth: the layer renders depth (its values include z)."""
         i1a = 1.0 / (1.0 - a)
-        tt = bs[0] * i1a  # T in front of this Gaussian, undoing its (1 - a)
+        tt = bs[B_T] * i1a  # T in front of this Gaussian, undoing its (1 - a)
         w = a * tt
-        gc = bs[2] * gd[6] + bs[3] * gd[7] + bs[4] * gd[8] + bs[5]
+        gc = bs[B_DC0] * gd[G_C0] + bs[B_DC1] * gd[G_C1] + bs[B_DC2] * gd[G_C2] + bs[B_DALPHA]
         if ti.static(depth):
-            gc += bs[6] * gd[2]
-            acc[2] += bs[6] * w
-        d_a = tt * gc - bs[1] * i1a  # the later Gaussians' share shrinks with (1 - a)
-        bs[1] += gc * w
-        bs[0] = tt
+            gc += bs[B_DDEPTH] * gd[G_Z]
+            acc[O_DZ] += bs[B_DDEPTH] * w
+        d_a = tt * gc - bs[B_SUFFIX] * i1a  # the later Gaussians' share shrinks with (1 - a)
+        bs[B_SUFFIX] += gc * w
+        bs[B_T] = tt
         if ti.static(appearance):
-            acc[5] += bs[2] * w
-            acc[6] += bs[3] * w
-            acc[7] += bs[4] * w
+            acc[O_DC0] += bs[B_DC0] * w
+            acc[O_DC1] += bs[B_DC1] * w
+            acc[O_DC2] += bs[B_DC2] * w
         if oe < ALPHA_MAX:  # a clamped alpha has no gradient
             if ti.static(appearance):
-                acc[4] += d_a * e
+                acc[O_DOPACITY] += d_a * e
             q = d_a * a  # dL/d(exponent); the exponent is -(dx^2 + dy^2) inv
-            acc[0] += q * dx
-            acc[1] += q * dy
-            acc[3] += q * (dx * dx + dy * dy)
+            acc[O_DU] += q * dx
+            acc[O_DV] += q * dy
+            acc[O_DR2D] += q * (dx * dx + dy * dy)
         return bs, acc
 
     @ti.func
     def finish(acc, inv, r):
         """Apply d(exponent)/du = 2 inv dx, d/dv = 2 inv dy, d/dr2d = 2 inv d^2 / r2d."""
-        acc[0] *= 2.0 * inv
-        acc[1] *= 2.0 * inv
-        acc[3] *= 2.0 * inv / r
+        acc[O_DU] *= 2.0 * inv
+        acc[O_DV] *= 2.0 * inv
+        acc[O_DR2D] *= 2.0 * inv / r
         return acc
 
     @ti.func
@@ -295,10 +329,10 @@ def raster_kernels(cfg: KernelConfig):
                 gd = g_depth[py, px]
         gv = g_vals[l, py, px]
         ga = g_alpha[l, py, px]
-        last = st[6]
+        last = st[F_LAST]
         if gv[0] == 0.0 and gv[1] == 0.0 and gv[2] == 0.0 and ga == 0.0 and gd == 0.0:
             last = 0.0
-        return ti.Vector([st[0], 0.0, gv[0], gv[1], gv[2], ga, gd, last], dt=real)
+        return ti.Vector([st[F_T], 0.0, gv[0], gv[1], gv[2], ga, gd, last], dt=real)
 
     @ti.kernel
     def backward(
@@ -331,7 +365,7 @@ def raster_kernels(cfg: KernelConfig):
                     for py, px in ti.ndrange((y0, y1), (x0, x1)):
                         bs = pixel_bstate(state, g_vals, g_alpha, g_depth, lay, py, px, height, width)
                         bstate[(lay * height + py) * width + px] = bs
-                        n_live = ti.max(n_live, ti.min(ti.cast(bs[7], ti.i32), end - start))
+                        n_live = ti.max(n_live, ti.min(ti.cast(bs[B_LAST], ti.i32), end - start))
                     for kk in range(n_live):
                         k = start + n_live - 1 - kk  # back to front
                         kl = ti.cast(k - start, real)
@@ -339,10 +373,10 @@ def raster_kernels(cfg: KernelConfig):
                         for l in ti.static(range(n_layers)):  # static: depth is compiled per layer
                             if l == lay and touches_rows(gd, y0, y1):
                                 g = pairs[k]
-                                u, v, o = gd[0], gd[1], gd[5]
+                                u, v, o = gd[G_U], gd[G_V], gd[G_OPACITY]
                                 acc = ti.Vector([0.0] * GOUT, dt=real)
                                 inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey, qy, m = _box(
-                                    x0, x1, y0, y1, u, v, gd[4], gd[3]
+                                    x0, x1, y0, y1, u, v, gd[G_CULL], gd[G_R2D]
                                 )
                                 for py in range(ry0, ry1 + 1):
                                     ex, qx = ex0, qx0
@@ -352,7 +386,7 @@ def raster_kernels(cfg: KernelConfig):
                                         a = ti.min(ALPHA_MAX, o * e)
                                         if a >= ALPHA_MIN:
                                             bs = bstate[row + px]
-                                            if kl < bs[7]:
+                                            if kl < bs[B_LAST]:
                                                 bs, acc = pair_grad(
                                                     bs,
                                                     gd,
@@ -366,10 +400,10 @@ def raster_kernels(cfg: KernelConfig):
                                                 )
                                                 bstate[row + px] = bs
                                     ey, qy = ey * qy, qy * m
-                                acc = finish(acc, inv, gd[3])
+                                acc = finish(acc, inv, gd[G_R2D])
                                 rc = rect[g]
-                                fy0, fy1 = _row_span(0, height, v, gd[4])  # all its rows in the image
-                                if (rc[2] - rc[0]) * (rc[3] - rc[1]) == 1 and y0 <= fy0 and fy1 < y1:
+                                fy0, fy1 = _row_span(0, height, v, gd[G_CULL])  # all its rows in the image
+                                if (rc[R_X1] - rc[R_X0]) * (rc[R_Y1] - rc[R_Y0]) == 1 and y0 <= fy0 and fy1 < y1:
                                     g_out[l, g] = acc  # no other tile or band has it: a plain store
                                 else:  # one atomic add per Gaussian, band and gradient it can have
                                     for c in ti.static(live_grads(l)):
@@ -382,20 +416,20 @@ def raster_kernels(cfg: KernelConfig):
                     start = tile_start[t]
                     for l in ti.static(range(n_layers)):
                         bs = pixel_bstate(state, g_vals, g_alpha, g_depth, l, py, px, height, width)
-                        stop = ti.min(tile_start[t + 1], start + ti.cast(bs[7], ti.i32))
+                        stop = ti.min(tile_start[t + 1], start + ti.cast(bs[B_LAST], ti.i32))
                         for kk in range(stop - start):
                             g = pairs[stop - 1 - kk]  # back to front from the last contributor
                             gd = gdata[l, stop - 1 - kk]
-                            if gd[4] > 0:
-                                inv = 0.5 / (gd[3] * gd[3])
-                                dx, dy = px - gd[0], py - gd[1]
+                            if gd[G_CULL] > 0:
+                                inv = 0.5 / (gd[G_R2D] * gd[G_R2D])
+                                dx, dy = px - gd[G_U], py - gd[G_V]
                                 e = ti.exp(-(dx * dx + dy * dy) * inv)
-                                a = ti.min(ALPHA_MAX, gd[5] * e)
+                                a = ti.min(ALPHA_MAX, gd[G_OPACITY] * e)
                                 if a >= ALPHA_MIN:
                                     acc = ti.Vector([0.0] * GOUT, dt=real)
                                     bs, acc = pair_grad(
-                                        bs, gd, e, gd[5] * e, a, dx, dy, acc, ti.static(l == 0 and has_depth)
+                                        bs, gd, e, gd[G_OPACITY] * e, a, dx, dy, acc, ti.static(l == 0 and has_depth)
                                     )
-                                    g_out[l, g] += finish(acc, inv, gd[3])
+                                    g_out[l, g] += finish(acc, inv, gd[G_R2D])
 
     return forward, backward
