@@ -102,7 +102,7 @@ def _ti_init(arch: str, threads: int, offline_cache: bool, debug: bool, pin_work
             f"use --arch auto or --arch cpu"
         )
     pinned = name == "cpu" and pin_workers and affinity.pin_workers(affinity.thread_ids() - existing, threads)
-    device = f"{os.cpu_count()} CPU threads" if name == "cpu" else name
+    device = f"{threads} CPU thread{'s' if threads != 1 else ''}" if name == "cpu" else name
     if pinned:
         device += ", workers pinned one per core"
     if name == "cuda":

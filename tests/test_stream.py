@@ -415,6 +415,20 @@ def test_force_starts_a_run_over_and_leaves_other_files(scene, tmp_path, capsys)
     assert len(list((run_dir / "renders").glob("*"))) == 2 * 2  # the first run's third frame is gone
 
 
+@pytest.mark.parametrize("threads, said", [(1, "1 CPU thread"), (2, "2 CPU threads")])
+def test_backend_line_counts_the_threads_taichi_was_given(threads, said):
+    code = f"from panotaichi import backend; print(backend.init(arch='cpu', threads={threads}).device)"
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1].split(",")[0] == said
+
+
 def test_arch_without_such_a_device_is_one_line(scene, tmp_path):
     from taichi.lang.misc import is_arch_supported
     import taichi as ti
