@@ -15,6 +15,9 @@ from tests.helpers.kernel_scenes import (
     assert_forward_matches,
     assert_stopping_fires,
     make_scene,
+    near_plane_scene,
+    one_pixel_scene,
+    one_tile_scene,
     opaque_wall_scene,
 )
 
@@ -28,9 +31,7 @@ def test_random_scene_odd_size(pixel_threads):
 
 @pytest.mark.parametrize("pixel_threads", PATHS)
 def test_over_a_thousand_gaussians_in_one_tile(pixel_threads):
-    # 1500 small, faint Gaussians all inside the first 16x16 tile: long lists, few stops.
-    tensors, K = make_scene(1500, seed=2, spread=0.2, opacity=(0.02, 0.2), radius=(0.01, 0.05))
-    K = torch.tensor([[30.0, 0.0, 7.5], [0.0, 30.0, 7.5], [0.0, 0.0, 1.0]])
+    tensors, K = one_tile_scene()
     m = tensors[0]
     u, v = 30.0 * m[:, 0] / m[:, 2] + 7.5, 30.0 * m[:, 1] / m[:, 2] + 7.5
     assert int(((u >= 0) & (u < 16) & (v >= 0) & (v < 16)).sum()) == 1500
@@ -39,10 +40,7 @@ def test_over_a_thousand_gaussians_in_one_tile(pixel_threads):
 
 @pytest.mark.parametrize("pixel_threads", PATHS)
 def test_behind_camera_and_near_plane(pixel_threads):
-    tensors, K = make_scene(300, seed=3, z=(-1.0, 0.5))
-    means = tensors[0]
-    means[:10, 2] = torch.tensor([0.0099, 0.0100, 0.0101, 0.0105, 0.011, 0.0, -0.01, 0.02, 0.05, 0.012])
-    means[:10, :2] = 0.001  # near the optical axis, so the near ones are huge on screen
+    tensors, K = near_plane_scene()
     out, _ = assert_forward_matches(tensors, K, 33, 25, pixel_threads)
     assert float(out.alpha.max()) > 0.5
 
@@ -69,8 +67,7 @@ def test_all_culled(pixel_threads):
 
 @pytest.mark.parametrize("pixel_threads", PATHS)
 def test_one_by_one_image(pixel_threads):
-    tensors, K = make_scene(200, seed=5, spread=0.05)
-    K = torch.tensor([[30.0, 0.0, 0.0], [0.0, 30.0, 0.0], [0.0, 0.0, 1.0]])
+    tensors, K = one_pixel_scene()
     out, _ = assert_forward_matches(tensors, K, 1, 1, pixel_threads)
     assert float(out.alpha) > 0.0
 

@@ -7,34 +7,14 @@ from panotaichi.kernels import render, render_dense
 from panotaichi.kernels.config import KernelConfig
 from panotaichi.kernels.rasterize import band_rows
 from tests.helpers.kernel_scenes import (
+    NAMES,
     PATHS,
     assert_forward_matches,
     assert_stopping_fires,
+    grads,
     make_scene,
     opaque_wall_scene,
 )
-
-NAMES = ("means_cam", "rgb", "radius", "opacity", "sem", "sem_radius", "sem_opacity", "K")
-
-
-def grads(fn, tensors, K, width, height, seed=0, sparse=0.0, **kw):
-    """Gradients of a random linear function of every output w.r.t. every float input; with
-    `sparse`, that share of the pixels (drawn per output) has zero weight, as a loss on sampled
-    pixels leaves them."""
-    leaves = [t.clone().requires_grad_(True) for t in tensors + [K]]
-    out = fn(*leaves[:7], leaves[7], width, height, **kw)
-    g, g_mask = torch.Generator().manual_seed(seed), torch.Generator().manual_seed(seed + 1)
-    loss = 0.0
-    for o in out:
-        if o is None:
-            continue
-        w = torch.randn(o.shape, generator=g, dtype=torch.float64)
-        if sparse:
-            keep = torch.rand(o.shape[:2], generator=g_mask, dtype=torch.float64) >= sparse
-            w = w * keep.reshape(*o.shape[:2], *[1] * (o.dim() - 2))
-        loss = loss + (w.to(o.dtype) * o).sum()
-    loss.backward()
-    return [t.grad for t in leaves]
 
 
 def assert_grads_match(tensors, K, width, height, pixel_threads, tol=1e-3, sparse=0.0):

@@ -5,6 +5,7 @@ import torch
 from panotaichi.kernels import reference, render, render_dense
 
 FIELDS = ("color", "depth", "alpha", "semantic", "semantic_alpha")
+NAMES = ("means_cam", "rgb", "radius", "opacity", "sem", "sem_radius", "sem_opacity", "K")  # render's float inputs
 PATHS = [False, True]  # the CPU per-Gaussian kernels, the GPU per-pixel kernels (on the CPU)
 
 
@@ -28,6 +29,54 @@ def make_scene(n, seed=0, dtype=torch.float32, z=(0.3, 4.0), spread=1.0, radius=
     ]
     K = torch.tensor([[30.0, 0.0, 17.3], [0.0, 28.0, 12.6], [0.0, 0.0, 1.0]], dtype=torch.float64)
     return [x.to(dtype) for x in t], K.to(dtype)
+
+
+def one_tile_scene():
+    """1500 small, faint Gaussians all inside the first 16x16 tile (of a 20x18 image): long lists, few stops."""
+    tensors, _ = make_scene(1500, seed=2, spread=0.2, opacity=(0.02, 0.2), radius=(0.01, 0.05))
+    return tensors, torch.tensor([[30.0, 0.0, 7.5], [0.0, 30.0, 7.5], [0.0, 0.0, 1.0]])
+
+
+def near_plane_scene():
+    """Gaussians behind the camera and in front of it, ten of them on and near the near plane close
+    to the optical axis, so that the near ones are huge on screen."""
+    tensors, K = make_scene(300, seed=3, z=(-1.0, 0.5))
+    means = tensors[0]
+    means[:10, 2] = torch.tensor([0.0099, 0.0100, 0.0101, 0.0105, 0.011, 0.0, -0.01, 0.02, 0.05, 0.012])
+    means[:10, :2] = 0.001
+    return tensors, K
+
+
+def one_pixel_scene():
+    """Gaussians around the optical axis of a camera whose principal point is the one pixel of a 1x1 image."""
+    tensors, _ = make_scene(200, seed=5, spread=0.05)
+    return tensors, torch.tensor([[30.0, 0.0, 0.0], [0.0, 30.0, 0.0], [0.0, 0.0, 1.0]])
+
+
+def render_and_grads(fn, tensors, K, width, height, seed=0, sparse=0.0, **kw):
+    """fn's outputs (`render` or `render_dense`) and the gradients of a random linear function of
+    every output w.r.t. every float input (NAMES). With `sparse`, that share of the pixels (drawn
+    per output) has zero weight, as a loss on sampled pixels leaves them. The weights are drawn
+    on the CPU, so tensors on any device get the same ones."""
+    leaves = [t.clone().requires_grad_(True) for t in tensors + [K]]
+    out = fn(*leaves[:7], leaves[7], width, height, **kw)
+    g, g_mask = torch.Generator().manual_seed(seed), torch.Generator().manual_seed(seed + 1)
+    loss = 0.0
+    for o in out:
+        if o is None:
+            continue
+        w = torch.randn(o.shape, generator=g, dtype=torch.float64)
+        if sparse:
+            keep = torch.rand(o.shape[:2], generator=g_mask, dtype=torch.float64) >= sparse
+            w = w * keep.reshape(*o.shape[:2], *[1] * (o.dim() - 2))
+        loss = loss + (w.to(device=o.device, dtype=o.dtype) * o).sum()
+    loss.backward()
+    return out, [t.grad for t in leaves]
+
+
+def grads(fn, tensors, K, width, height, seed=0, sparse=0.0, **kw):
+    """The gradients of `render_and_grads`."""
+    return render_and_grads(fn, tensors, K, width, height, seed, sparse, **kw)[1]
 
 
 def assert_forward_matches(tensors, K, width, height, pixel_threads, tol=1e-4):
