@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from panotaichi import backend
-from panotaichi.kernels.autograd import project_and_bin
+from panotaichi.kernels.jobs import project_and_bin
 from panotaichi.kernels.config import KernelConfig
 from panotaichi.kernels.tile_sort import DIGIT, SMALL
 from tests.helpers.kernel_scenes import PATHS, make_scene

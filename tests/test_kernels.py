@@ -7,7 +7,7 @@ import torch
 
 from panotaichi import backend
 from panotaichi.kernels import render, render_dense
-from panotaichi.kernels.autograd import _forward_job
+from panotaichi.kernels.jobs import forward_job
 from panotaichi.kernels.config import NOT_STOPPED, KernelConfig
 from tests.helpers.kernel_scenes import (
     FIELDS,
@@ -88,7 +88,7 @@ def test_opaque_wall(pixel_threads):
     means, rgb, radius, opacity, sem, sem_radius, sem_opacity = tensors
     k4 = [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]
     state, _ = backend.launch(
-        _forward_job,
+        forward_job,
         cfg,
         means,
         torch.stack([radius, sem_radius]),

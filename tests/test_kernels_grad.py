@@ -5,7 +5,7 @@ import torch
 
 from panotaichi.kernels import render, render_dense
 from panotaichi.kernels.config import KernelConfig
-from panotaichi.kernels.rasterize import band_rows
+from panotaichi.kernels.raster_common import band_rows
 from tests.helpers.kernel_scenes import (
     NAMES,
     PATHS,

@@ -28,8 +28,9 @@ import torch
 with contextlib.redirect_stdout(sys.stderr):
     from panotaichi import backend
     from panotaichi.kernels import render
-    from panotaichi.kernels.autograd import _DTYPES, project_and_bin
+    from panotaichi.kernels.api import _DTYPES
     from panotaichi.kernels.config import ALPHA_MIN, KernelConfig
+    from panotaichi.kernels.jobs import project_and_bin
     from panotaichi.slam.pose import quat_to_rotmat_torch
 
 CASES = {"ff320": (320, 240, 1), "ff640": (640, 480, 1), "ff1200": (1200, 680, 1), "mapped": (320, 240, 5)}

@@ -1,14 +1,19 @@
 """Differentiable splatting in Taichi: `render(means_cam, rgb, radius, opacity, sem, sem_radius,
 sem_opacity, K, width, height, *, layers="both") -> RenderOutput`.
 
-Pipeline (one file per stage): project.py (screen centres, radii, exact culling radii, tile
-rectangles) -> binning.py (pairs sorted by tile and depth) -> rasterize.py (forward/backward, a
-CPU per-Gaussian path and a GPU per-pixel path) -> autograd.py (the torch.autograd.Function).
+A stage per file; each kernel comes from a cached factory keyed by what it specialises on:
+  project.py          1  screen centres, radii, exact culling radii, tile rectangles
+  binning.py          2  Gaussian-tile pairs sorted by tile and depth (+ tile_sort.py, CPU)
+  raster_forward.py   3  composite each tile's list front to back into per-pixel state
+  raster_backward.py  3  walk it back to front into screen-space gradients
+  raster_common.py       what both rasterizers share: task layout, the separable box
+The glue: jobs.py chains the stages on the Taichi owner thread, autograd.py is the
+torch.autograd.Function around those jobs, api.py `render` (argument checks, config choice).
 reference.py is the dense pure-PyTorch twin the tests check against; config.py holds the pinned
-constants and the frozen KernelConfig that keys the compiled kernels.
+constants, the record layouts and the frozen KernelConfig; tasks.py spreads CPU tasks over threads.
 """
 
-from panotaichi.kernels.autograd import render
+from panotaichi.kernels.api import render
 from panotaichi.kernels.reference import render_dense
 
 __all__ = ["render", "render_dense"]

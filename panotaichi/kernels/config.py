@@ -19,7 +19,7 @@ LOG_255 = math.log(255.0)  # culling radius r2d*sqrt(2*ln(255*o)) = r2d*sqrt(2*(
 CULL_MARGIN = 1e-4
 CULL_PAD = 1e-3
 # Below this screen radius (pixels) the CPU kernels evaluate exp per pixel instead of the
-# separable recurrence (rasterize._box): its ratio factor grows like exp(3.4 / r) and must stay
+# separable recurrence (raster_common.box): its ratio factor grows like exp(3.4 / r) and must stay
 # far from float32 overflow (exp(88)); at 0.25 it is at most exp(14).
 RECUR_MIN_R = 0.25
 
