@@ -1,7 +1,8 @@
 """Time Spatial-Temporal Lifting: ms per call for T frames at 320x240 and 640x480, points/s.
 
 Uses T frames of 7-Scenes redkitchen with its real pseudo-labels when ../shared/data has them
-(frames 0, 10, 20, ... at their poses), else a synthetic scene from `panotaichi.synth`. Prints
+(frames 0, 10, 20, ... at their poses), else a synthetic scene from `panotaichi.synth`, or the
+scene folder given with --scene (resized to each size; every --gap-th frame, as above). Prints
 the median of --runs calls after one warm-up (which compiles the kernels) of: the whole STL call
 (back-projection, hashing, track association, vote, refined labels), its Taichi part alone, and
 the same voxel grouping + majority vote done with numpy (np.unique) as a reference point.
@@ -30,8 +31,10 @@ from panotaichi.stl import SpatialTemporalLifting
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "7scenes-redkitchen"
 
 
-def load_frames(size: str, frames: int, gap: int, tmp: Path):
-    if (SHARED / "panoptic_pred").is_dir():
+def load_frames(size: str, frames: int, gap: int, tmp: Path, scene: str = ""):
+    if scene:
+        where, source = Path(scene), Path(scene).name
+    elif (SHARED / "panoptic_pred").is_dir():
         where, source = SHARED, "7scenes-redkitchen"
     else:
         from panotaichi.synth.generate import synth_scene
@@ -85,13 +88,14 @@ def main(argv=None) -> int:
     ap.add_argument("--voxel", type=float, default=STLConfig().voxel_size)
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--scene", default="", help="a scene folder with pseudo-labels to take the T frames from")
     args = ap.parse_args(argv)
     info = backend.init(arch=args.arch)
     device = backend.torch_device()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for size in args.sizes.split(","):
-            views, categories, source = load_frames(size, args.frames, args.gap, Path(tmp))
+            views, categories, source = load_frames(size, args.frames, args.gap, Path(tmp), args.scene)
             # T-frame STL: a persistent memory would skip the votes of frames it has seen
             cfg = STLConfig(frames=args.frames, voxel_size=args.voxel, persistent=False)
             stl = SpatialTemporalLifting(cfg, categories, device)
