@@ -534,6 +534,12 @@ class Run:
         """A command that runs a tool script (or `-m module`) with ABSENT blocked."""
         return [sys.executable, str(Path(__file__).resolve()), "--exec", *script_or_module]
 
+    def keep(self, path: Path) -> None:
+        """Append a subprocess's stdout (a file in the work folder, gone at the end) to the log."""
+        if path.is_file():
+            with open(self.log, "a") as fh:
+                fh.write(f"--- stdout of the command above ({path.name}):\n{path.read_text(errors='replace')}\n")
+
     def output(self) -> str:
         """What the subprocesses of the current part wrote to the log."""
         with open(self.log, "rb") as fh:
@@ -717,6 +723,7 @@ def part_profile(run: Run, budget: float) -> dict:
         args = f"tools/profile.py --arch {m.arch} --json --cases {m.profile_cases} --runs {m.profile_runs} {extra}"
         cmd = run.tool(args.split() + ["--stl", ""])
         codes, timed_out = run.wait([run.spawn(cmd, stdout=stdout)], left)
+        run.keep(stdout)
         rows = [r for r in _read_jsonl(stdout) if "case" in r]
         status = _status(codes, timed_out, bool(rows))
         runs.append({"label": label, "status": status, "rows": rows, "exit": codes, "timed_out": timed_out})
@@ -734,6 +741,7 @@ def part_stl(run: Run, budget: float) -> dict:
     args = ["tools/bench_stl.py", "--arch", m.arch, "--json", "--sizes", m.stl_sizes, "--runs", str(m.stl_runs)]
     cmd = run.tool(args + ["--scene", str(scene), "--gap", "1"])
     codes, timed_out = run.wait([run.spawn(cmd, stdout=stdout)], budget)
+    run.keep(stdout)
     text = stdout.read_text() if stdout.is_file() else ""
     start = re.search(r"^\{", text, re.M)  # after Taichi's banner
     try:
@@ -751,6 +759,7 @@ def part_pytest(run: Run, budget: float) -> dict:
     args = ["-m", "pytest", "-v", "-p", "no:cacheprovider", *run.mode.pytest_args]
     cmd = run.tool(args)
     codes, timed_out = run.wait([run.spawn(cmd, stdout=stdout, PANOTAICHI_TEST_ARCH=run.mode.arch)], budget)
+    run.keep(stdout)
     text = stdout.read_text(errors="replace") if stdout.is_file() else ""
     outcomes = re.findall(r"^(tests/\S+) (PASSED|FAILED|ERROR|SKIPPED|XFAIL|XPASS)", text, re.M)
     counts: dict[str, int] = {}
