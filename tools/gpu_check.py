@@ -498,8 +498,8 @@ class Run:
         with open(self.log, "a") as fh:
             fh.write(f"\n$ {' '.join(cmd)}\n")
         with open(self.log, "ab") as log, open(stdout or os.devnull, "wb") as sink:
-            # its own process group, so that a timeout kills its children too; not a session of its
-            # own, which would outlive the command that started this run
+            # its own process group (setpgid), so that a timeout kills its children too; setsid
+            # would let it outlive the command that started this run
             return subprocess.Popen(
                 cmd,
                 cwd=ROOT,
