@@ -140,40 +140,39 @@ def backward_kernel(cfg: KernelConfig):
 
     @ti.func
     def pixel_thread(
-        idx,
+        t,
+        px,
+        py,
         tile_start: ti.template(),
         pairs: ti.template(),
         gdata: ti.template(),
         width,
         height,
-        tiles_x,
         state: ti.template(),
         g_vals: ti.template(),
         g_alpha: ti.template(),
         g_depth: ti.template(),
         g_out: ti.template(),
     ):
-        """GPU path: one pixel in every layer, its tile's list back to front from its last
-        contributor; an atomic add per pair."""
-        t, px, py = rf.pixel_of(idx, tiles_x)
-        if px < width and py < height:
-            start = tile_start[t]
-            for l in ti.static(range(layers)):
-                bs = pixel_bstate(state, g_vals, g_alpha, g_depth, l, py, px, width, height)
-                stop = ti.min(tile_start[t + 1], start + ti.cast(bs[B_LAST], ti.i32))
-                for kk in range(stop - start):
-                    g = pairs[stop - 1 - kk]  # back to front from the last contributor
-                    gd = gdata[l, stop - 1 - kk]
-                    if gd[G_CULL] > 0:
-                        inv = 0.5 / (gd[G_R2D] * gd[G_R2D])
-                        dx, dy = px - gd[G_U], py - gd[G_V]
-                        e = ti.exp(-(dx * dx + dy * dy) * inv)
-                        a = ti.min(ALPHA_MAX, gd[G_OPACITY] * e)
-                        if a >= ALPHA_MIN:
-                            acc = ti.Vector([0.0] * GOUT, dt=real)
-                            depth = ti.static(l == 0 and has_depth)
-                            bs, acc = pair_grad(bs, gd, e, gd[G_OPACITY] * e, a, dx, dy, acc, depth)
-                            g_out[l, g] += finish(acc, inv, gd[G_R2D])
+        """GPU path: pixel (px, py) of tile t in every layer, its tile's list back to front from
+        its last contributor; an atomic add per pair."""
+        start = tile_start[t]
+        for l in ti.static(range(layers)):
+            bs = pixel_bstate(state, g_vals, g_alpha, g_depth, l, py, px, width, height)
+            stop = ti.min(tile_start[t + 1], start + ti.cast(bs[B_LAST], ti.i32))
+            for kk in range(stop - start):
+                g = pairs[stop - 1 - kk]  # back to front from the last contributor
+                gd = gdata[l, stop - 1 - kk]
+                if gd[G_CULL] > 0:
+                    inv = 0.5 / (gd[G_R2D] * gd[G_R2D])
+                    dx, dy = px - gd[G_U], py - gd[G_V]
+                    e = ti.exp(-(dx * dx + dy * dy) * inv)
+                    a = ti.min(ALPHA_MAX, gd[G_OPACITY] * e)
+                    if a >= ALPHA_MIN:
+                        acc = ti.Vector([0.0] * GOUT, dt=real)
+                        depth = ti.static(l == 0 and has_depth)
+                        bs, acc = pair_grad(bs, gd, e, gd[G_OPACITY] * e, a, dx, dy, acc, depth)
+                        g_out[l, g] += finish(acc, inv, gd[G_R2D])
 
     @ti.kernel
     def backward(
@@ -219,8 +218,10 @@ def backward_kernel(cfg: KernelConfig):
         else:
             ti.loop_config(block_dim=block)
             for idx in range((tile_start.shape[0] - 1) * block):
-                pixel_thread(
-                    idx, tile_start, pairs, gdata, width, height, tiles_x, state, g_vals, g_alpha, g_depth, g_out
-                )
+                t, px, py = rf.pixel_of(idx, tiles_x)
+                if px < width and py < height:
+                    pixel_thread(
+                        t, px, py, tile_start, pairs, gdata, width, height, state, g_vals, g_alpha, g_depth, g_out
+                    )
 
     return backward

@@ -39,10 +39,10 @@ def forward_kernel(cfg: KernelConfig):
         return ti.Vector([0.0, gd[G_C0], gd[G_C1], gd[G_C2], 1.0, gd[G_Z], 0.0], dt=real)
 
     @ti.func
-    def splat_band(gd, kl, lay, x0, x1, y0, y1, width, height, state: ti.template()):
+    def splat_band(gd, kl, lay, x0, x1, y0, y1, width, height, n_open, state: ti.template()):
         """CPU path: Gaussian gd (tile-local index kl) over the band's pixels in its box, each
-        pixel that has not stopped before it. Returns how many pixels stop at it."""
-        stopped = 0
+        pixel that has not stopped before it. Returns n_open, the band's pixels still open, less
+        those that stop at it."""
         u, v, o = gd[G_U], gd[G_V], gd[G_OPACITY]
         add = contrib(gd)
         inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey, qy, m = box(x0, x1, y0, y1, u, v, gd[G_CULL], gd[G_R2D])
@@ -58,40 +58,36 @@ def forward_kernel(cfg: KernelConfig):
                         tn = st[F_T] * (1.0 - a)
                         if tn < T_MIN:
                             st[F_LAST] = kl
-                            stopped += 1
+                            n_open -= 1
                         else:
                             st += (a * st[F_T]) * add
                             st[F_T] = tn
                         state[row + px] = st
             ey, qy = ey * qy, qy * m
-        return stopped
+        return n_open
 
     @ti.func
-    def pixel_thread(
-        idx, tile_start: ti.template(), gdata: ti.template(), width, height, tiles_x, state: ti.template()
-    ):
-        """GPU path: one pixel's state in every layer, its tile's list front to back."""
-        t, px, py = rf.pixel_of(idx, tiles_x)
-        if px < width and py < height:
-            start = tile_start[t]
-            for l in ti.static(range(layers)):
-                st = fresh_state()
-                for k in range(start, tile_start[t + 1]):
-                    gd = gdata[l, k]
-                    if gd[G_CULL] > 0:
-                        inv = 0.5 / (gd[G_R2D] * gd[G_R2D])
-                        a = ti.min(
-                            ALPHA_MAX,
-                            gd[G_OPACITY] * ti.exp(-((px - gd[G_U]) ** 2 + (py - gd[G_V]) ** 2) * inv),
-                        )
-                        if a >= ALPHA_MIN:
-                            tn = st[F_T] * (1.0 - a)
-                            if tn < T_MIN:
-                                st[F_LAST] = ti.cast(k - start, real)
-                                break
-                            st += (a * st[F_T]) * contrib(gd)
-                            st[F_T] = tn
-                state[pixel_row(l, py, width, height) + px] = st
+    def pixel_thread(t, px, py, tile_start: ti.template(), gdata: ti.template(), width, height, state: ti.template()):
+        """GPU path: pixel (px, py) of tile t in every layer, its tile's list front to back."""
+        start = tile_start[t]
+        for l in ti.static(range(layers)):
+            st = fresh_state()
+            for k in range(start, tile_start[t + 1]):
+                gd = gdata[l, k]
+                if gd[G_CULL] > 0:
+                    inv = 0.5 / (gd[G_R2D] * gd[G_R2D])
+                    a = ti.min(
+                        ALPHA_MAX,
+                        gd[G_OPACITY] * ti.exp(-((px - gd[G_U]) ** 2 + (py - gd[G_V]) ** 2) * inv),
+                    )
+                    if a >= ALPHA_MIN:
+                        tn = st[F_T] * (1.0 - a)
+                        if tn < T_MIN:
+                            st[F_LAST] = ti.cast(k - start, real)
+                            break
+                        st += (a * st[F_T]) * contrib(gd)
+                        st[F_T] = tn
+            state[pixel_row(l, py, width, height) + px] = st
 
     @ti.kernel
     def forward(
@@ -119,14 +115,16 @@ def forward_kernel(cfg: KernelConfig):
                     n_open = (x1 - x0) * (y1 - y0)
                     k = start
                     while k < end and n_open > 0:
+                        kl = ti.cast(k - start, real)
                         gd = gdata[lay, k]
                         if touches_rows(gd, y0, y1):
-                            kl = ti.cast(k - start, real)
-                            n_open -= splat_band(gd, kl, lay, x0, x1, y0, y1, width, height, state)
+                            n_open = splat_band(gd, kl, lay, x0, x1, y0, y1, width, height, n_open, state)
                         k += 1
         else:
             ti.loop_config(block_dim=block)
             for idx in range((tile_start.shape[0] - 1) * block):
-                pixel_thread(idx, tile_start, gdata, width, height, tiles_x, state)
+                t, px, py = rf.pixel_of(idx, tiles_x)
+                if px < width and py < height:
+                    pixel_thread(t, px, py, tile_start, gdata, width, height, state)
 
     return forward
