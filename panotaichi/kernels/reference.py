@@ -1,7 +1,9 @@
 """The dense pure-PyTorch twin of the splatting kernels: every pixel against every Gaussian.
 
 It implements the pinned splatting math directly and is differentiable by torch autograd, so
-the tests use it as the independent reference for the Taichi kernels' outputs and gradients.
+the tests use it as the independent reference for the Taichi kernels' outputs and gradients
+(its backward is torch's). Stage by stage: `project_dense` is projection and binning (one global
+depth order instead of per-tile lists), `_alpha` and `_layer` the rasterizer's compositing.
 Memory is O(H*W*N): meant for small images (tests), not for SLAM.
 """
 
@@ -38,6 +40,22 @@ def _alpha(d2: torch.Tensor, r2d: torch.Tensor, opacity: torch.Tensor) -> torch.
     return torch.where(a >= ALPHA_MIN, a, torch.zeros_like(a))
 
 
+def project_dense(means_cam: torch.Tensor, K: torch.Tensor):
+    """The Gaussians in front of the near plane, front to back, and their screen centres.
+
+    means_cam (N,3); K (3,3). Returns idx (M,) their ids, sorted by z (a stable sort keeps ties in
+    index order, as the kernels' binning does); u, v, z (M,); f = (fx + fy) / 2, by which a
+    radius r at depth z is f r / z pixels on screen.
+    """
+    z = means_cam[:, 2]
+    idx = torch.nonzero(z > NEAR).flatten()
+    idx = idx[torch.sort(z[idx], stable=True).indices]
+    m = means_cam[idx]
+    x, y, zs = m[:, 0], m[:, 1], m[:, 2]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    return idx, fx * x / zs + cx, fy * y / zs + cy, zs, 0.5 * (fx + fy)
+
+
 def render_dense(
     means_cam, rgb, radius, opacity, sem, sem_radius, sem_opacity, K, width, height, layers: str = "both"
 ) -> RenderOutput:
@@ -52,17 +70,7 @@ def render_dense(
         raise ValueError(f"layers must be one of {LAYERS}, not {layers!r}")
     width, height = int(width), int(height)
     dtype, device = means_cam.dtype, means_cam.device
-    z = means_cam[:, 2]
-    visible = z > NEAR
-    idx = torch.nonzero(visible).flatten()
-    # Front to back by z; a stable sort keeps ties in index order, as the kernels do.
-    idx = idx[torch.sort(z[idx], stable=True).indices]
-    m = means_cam[idx]
-    x, y, zs = m[:, 0], m[:, 1], m[:, 2]
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    u = fx * x / zs + cx
-    v = fy * y / zs + cy
-    f = 0.5 * (fx + fy)
+    idx, u, v, zs, f = project_dense(means_cam, K)
     rows = torch.arange(height, dtype=dtype, device=device)
     cols = torch.arange(width, dtype=dtype, device=device)
     pv, pu = torch.meshgrid(rows, cols, indexing="ij")
