@@ -107,7 +107,8 @@ class PanopticConfig:
     overlap_threshold: float = 0.8
     iterations: int = 30  # per lifting call after the warm-up
     no_object_weight: float = 0.1  # CE weight of the no-object class (MaskFormer's eos_coef)
-    sample_pixels: int = 4096  # labelled pixels drawn per iteration for matching cost and loss
+    sample_pixels: int = 4096  # labelled pixels drawn per view and iteration (0: all of them, Eq. 13)
+    views_per_step: int = 1  # of the T views, scored per iteration, taken in turn (0: all T, Eq. 13)
     sample_tiles: float = 1.0  # share of a view's labelled tiles rendered per iteration (1: all)
     min_target_pixels: int = 16  # smaller target segments are ignored
     lr_sem_radius: float = 1e-3
@@ -136,6 +137,8 @@ class STLConfig:
     min_overlap: float = 0.5  # share of a segment's already-labelled voxels a track needs to claim it
     min_pixels: int = 20  # and at least this many pixels
     fill_void: bool = True  # void pixels with depth take their voxel's label
+    stuff_by_class: bool = True  # a stuff segment joins its class's one track, not the voxels' track
+    soft: bool = False  # targets weighted by the voxel's vote share (Eq. 12's mean) instead of 0/1
 
 
 @dataclass(frozen=True)

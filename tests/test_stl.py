@@ -122,6 +122,7 @@ def test_voxel_keys_match_numpy_backprojection():
 
 CATS = {
     1: Category(1, "wall", False),
+    2: Category(2, "rug", False),
     5: Category(5, "table", True),
     6: Category(6, "chair", True),
     7: Category(7, "sofa", True),
@@ -219,3 +220,21 @@ def test_votes_follow_a_voxel_table_rehash():
     torch.testing.assert_close(after[new_slots], before[old_slots])
     torch.testing.assert_close(share_after[new_slots], share_before[old_slots])
     assert (before[old_slots] >= 0).all()
+
+
+@pytest.mark.parametrize("by_class", [True, False])
+def test_stuff_segment_keeps_its_class_track_where_another_stuff_class_was_seen_first(by_class):
+    # the first view calls the whole plane wall; the next three see a rug on its left half. By
+    # voxels the rug segment lies on the wall's track; by class it has a track of its own.
+    views = [_plane_view(0, np.full((30, 40), 3), {3: 1}, 0)]
+    for t in (1, 2, 3):
+        ids = np.where(np.arange(40) < 20, 8, 9)[None].repeat(30, 0)
+        views.append(_plane_view(0, ids, {8: 2, 9: 1}, t))
+    stl = SpatialTemporalLifting(STLConfig(persistent=True, min_pixels=5, stuff_by_class=by_class), CATS)
+    res = stl(views[:1])
+    res = stl(views[1:])
+    sem = res.labels[-1].semantic()
+    if by_class:
+        assert (sem[:, 2:18] == 2).all() and (sem[:, 22:] == 1).all()  # 3 rug views outvote 1 wall view
+    else:
+        assert (sem[:, 2:18] == 1).all()  # the rug was absorbed by the wall's track

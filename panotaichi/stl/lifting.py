@@ -18,14 +18,20 @@ first, through a voxel label memory:
    2D model that splits an object in one view is merged by the views that do not.
 3. Voxels the frame reaches first take its tracks.
 
+Stuff is simpler (`stuff_by_class`): a stuff class is one segment per scene, so a stuff segment
+joins its class's one track. By voxels it would join whatever track saw those voxels first, and
+a rug the first view called floor would stay floor for good.
+
 Then every voxel votes and each pixel takes its voxel's winner; void pixels with depth take it
 too, so labels seen in one view fill holes of another. A view casts one vote per track it shows
 in a voxel, not one per pixel: a close view puts many pixels into a voxel that a far view hits
 with a few, and would otherwise outvote every other view there (ties go to the track with more
 pixels). All in Taichi (`VoteTable`): a hash table of (voxel, track, view) triples dedupes the
 votes, one of (voxel, track) pairs counts them, an atomic max over the packed
-votes | pixels | track picks each voxel's winner. A track's class is the pixel-weighted majority
-of its segments' classes, so class flicker between views is voted away as well.
+votes | pixels | track picks each voxel's winner; the winner's share of the votes is the
+pixel's confidence, its target value with `soft` (Eq. 12's mean, kept at its largest entry). A
+track's class is the pixel-weighted majority of its segments' classes, so class flicker between
+views is voted away as well.
 
 Without `persistent` (the paper's STL) each call starts afresh: tracks, votes and memory cover
 the T frames only. With it the voxel table, the votes, the memory and the tracks' classes live
@@ -88,11 +94,32 @@ class SpatialTemporalLifting:
         self.track_thing: list[bool] = []
         self.class_votes: list[dict[int, int]] = []  # per track: category id -> pixels
         self.voted: set[int] = set()  # frames whose votes (voxels and classes) are in
+        self.stuff_tracks: dict[int, int] = {}  # stuff category id -> its track
 
     def _new_track(self, isthing: bool) -> int:
         self.track_thing.append(bool(isthing))
         self.class_votes.append({})
         return len(self.track_thing) - 1
+
+    def _claim(self, overlap: np.ndarray, isthing: bool) -> int:
+        """The track a segment joins, given its pixels' overlap (n_tracks,) with the remembered
+        tracks: the most overlapped one if it holds enough of them, else a new track."""
+        n_known = overlap.sum()
+        best = int(overlap.argmax()) if n_known else -1
+        if (
+            best >= 0
+            and overlap[best] >= self.cfg.min_pixels
+            and overlap[best] >= self.cfg.min_overlap * n_known
+            and self.track_thing[best] == isthing
+        ):
+            return best
+        return self._new_track(isthing)
+
+    def _stuff_track(self, category: int) -> int:
+        """The one track of a stuff class: a stuff class is one segment per scene."""
+        if category not in self.stuff_tracks:
+            self.stuff_tracks[category] = self._new_track(False)
+        return self.stuff_tracks[category]
 
     def __call__(self, frames: list[tuple[Frame, np.ndarray]]) -> LiftResult:
         """frames: [(Frame with depth and pseudo_labels, c2w (4,4)), ...], oldest first."""
@@ -164,17 +191,10 @@ class SpatialTemporalLifting:
         for j in np.argsort(-sizes, kind="stable"):
             if sizes[j] == 0:
                 continue
-            n_known = overlap[j].sum()
-            best = int(overlap[j].argmax()) if n_known else -1
-            if (
-                best >= 0
-                and overlap[j, best] >= self.cfg.min_pixels
-                and overlap[j, best] >= self.cfg.min_overlap * n_known
-                and self.track_thing[best] == bool(things[j])
-            ):
-                seg_track[j] = best
+            if things[j] or not self.cfg.stuff_by_class:
+                seg_track[j] = self._claim(overlap[j], bool(things[j]))
             else:
-                seg_track[j] = self._new_track(bool(things[j]))
+                seg_track[j] = self._stuff_track(int(cats[j]))
             if vote or not self.class_votes[seg_track[j]]:
                 votes = self.class_votes[seg_track[j]]
                 votes[int(cats[j])] = votes.get(int(cats[j]), 0) + int(sizes[j])
