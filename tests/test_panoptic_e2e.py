@@ -7,13 +7,18 @@ scene-level PQ (ids must agree across frames, which per-frame pseudo-label ids d
 import numpy as np
 import pytest
 
-from panotaichi.config import Config, SynthConfig, apply_overrides
+from pathlib import Path
+
+from panotaichi.config import Config, SynthConfig, apply_overrides, load_config
 from panotaichi.eval.panoptic import PanopticAccumulator, ScenePanopticAccumulator
 from panotaichi.io import open_scene
 from panotaichi.panoptic import PanopticLifter
 from panotaichi.slam.core import SlamCore
 from panotaichi.synth.generate import synth_scene
 from panotaichi.types import PanopticLabels
+
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -62,6 +67,36 @@ def test_map_beats_pseudo_labels(tiny_scene, sample_tiles):
     # the checkpoint round-trips
     lifter.load_state_dict(state)
     assert all(np.array_equal(a, b) for a, b in zip(lifter.head.state_dict().values(), state["head"].values()))
+
+
+def test_paper_mode_lifts_all_pixels_of_all_views_with_soft_targets(tiny_scene):
+    """configs/paper.toml: Eq. 13 over every labelled pixel of the T views per step, Eq. 12's
+    vote-share targets, the window's STL alone; the map still beats its pseudo-labels."""
+    cfg = load_config(path=ROOT / "configs" / "paper.toml", preset="synthetic", budget="paper")
+    cfg = apply_overrides(
+        cfg,
+        {
+            "tracking": {"use_gt_poses": True},
+            "mapping": {"iterations": 15},
+            "panoptic": {"warmup_iterations": 60, "iterations": 20, "num_regions": 32},
+        },
+    )
+    assert cfg.panoptic.sample_pixels == 0 and cfg.panoptic.views_per_step == 0 and cfg.stl.soft
+    with open_scene(tiny_scene) as scene:
+        frames = list(scene)[:2]
+        core = SlamCore(cfg, scene.intrinsics)
+        lifter = PanopticLifter(cfg, scene.intrinsics, scene.categories, core.gmap)
+        window = core.map(frames[0], frames[0].pose_gt).window
+        window = core.map(frames[1], frames[1].pose_gt).window
+        res = lifter.stl([(f, p) for f, p in sorted(window, key=lambda v: v[0].index)])
+        tgt = lifter._target(res.labels[0], window[0][1], res.confidence[0])
+        labelled = int((res.labels[0].ids > 0).sum())
+        assert len(tgt.pixels) <= labelled and len(lifter._sample(tgt)[0]) == len(tgt.pixels)
+        assert tgt.weight is not None and 0 < float(tgt.weight.min()) <= float(tgt.weight.max()) <= 1
+    scores, _, _ = _run(tiny_scene, cfg)
+    (map_pq, map_scene_pq), (pseudo_pq, pseudo_scene_pq) = scores["map"], scores["pseudo"]
+    assert map_pq > pseudo_pq
+    assert map_scene_pq > pseudo_scene_pq + 10
 
 
 def test_tile_sampling_draws_only_from_the_rendered_tiles(tiny_scene):

@@ -1,26 +1,33 @@
-"""Panoptic reconstruction benchmark: map renders vs pseudo-labels, and the STL ablation.
+"""Panoptic ablation: the map's labels against its pseudo-labels, per variant, over seeds and noise.
 
-For each scene (synthesised here at each --noise level, or given with --scene) it scores the
-pseudo-labels with `evaluate_labels` and runs the pipeline once per variant, scoring the run
-folder with `evaluate_run` (what `panotaichi eval` prints):
+For each synthetic scene (every --seeds x --noise pair, made here and cached in OUT, or one
+--scene) it scores the pseudo-labels (`evaluate_labels`) and runs `stream` once per variant
+with the settings `stream` picks itself (the cpu budget on the CPU, threaded), scoring the run
+folder with `evaluate_run` (what `panotaichi eval` prints). Variants, each one change against
+the defaults:
 
-    geometry  --no-panoptic (ATE / PSNR without the panoptic losses)
-    nostl     the head learns from the raw per-frame pseudo-labels
-    stl2      STL over T = 2 frames
-    stl4      STL over T = 4 frames (the paper's setting)
-    persist   STL over T = 4 frames with the persistent voxel memory (the default)
+    default      stream's defaults
+    paper        --budget paper --config configs/paper.toml (PanoSLAM as written)
+    persistent   STL's voxel memory over the whole sequence instead of each window's T frames
+    stuff_voxel  stuff segments join the voxels' track, as things do, not their class's track
+    soft         targets weighted by the voxel vote share (Eq. 12's mean)
+    conf08       inference keeps regions above confidence 0.8 (MaskFormer's) instead of 0.5
+    nostl        the raw per-frame pseudo-labels, no STL
+    geometry     --no-panoptic (tracking and lifting time without the semantic layer)
 
-Results go to OUT/results.json and a markdown table on stdout. Runs are slow on a CPU: keep
-scenes small (the defaults take minutes per variant on 2 cores).
+Results go to OUT/results.json (an interrupted invocation picks up where it stopped) and one
+markdown table per noise level, means over the seeds, on stdout. On two cores a 300-frame run
+takes about 20 minutes: --frames and --size make smaller ablations.
 
-    .venv/bin/python tools/bench_panoptic.py --out /tmp/bench --noise 1,2 --frames 40 --size 128x96
-    .venv/bin/python tools/bench_panoptic.py --out /tmp/bench7 --scene ../shared/data/7scenes-redkitchen \\
-        --variants stl4 --set reader.size=160x120 --set reader.stride=4 --gt-poses
+    .venv/bin/python tools/bench_panoptic.py --out /tmp/abl --seeds 0,1,2 --noise 0.7,1.0 --frames 100
+    .venv/bin/python tools/bench_panoptic.py --out /tmp/abl7 --scene ../shared/data/7scenes-redkitchen \\
+        --variants default --set reader.stride=4
 """
 
 import argparse
 import json
 import shutil
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -35,14 +42,30 @@ from panotaichi.eval.report import evaluate_labels, evaluate_run  # noqa: E402
 from panotaichi.io import detect_layout  # noqa: E402
 from panotaichi.pipeline import run as run_pipeline  # noqa: E402
 
-VARIANTS = {
-    "geometry": {"panoptic": {"enabled": False}},
+PAPER_TOML = Path(__file__).resolve().parents[1] / "configs" / "paper.toml"
+VARIANTS: dict[str, dict] = {
+    "default": {},
+    "paper": {},  # --budget paper + configs/paper.toml, see _config
+    "persistent": {"stl": {"persistent": True}},
+    "stuff_voxel": {"stl": {"stuff_by_class": False}},
+    "soft": {"stl": {"soft": True}},
+    "conf08": {"panoptic": {"confidence_threshold": 0.8}},
     "nostl": {"stl": {"enabled": False}},
-    "stl2": {"stl": {"frames": 2, "persistent": False}},
-    "stl4": {"stl": {"frames": 4, "persistent": False}},
-    "persist": {"stl": {"frames": 4, "persistent": True}},
+    "geometry": {"panoptic": {"enabled": False}},
 }
-KEYS = ("pq", "sq", "rq", "miou", "pq_scene", "id_consistency", "ate_rmse_cm", "psnr")
+COLUMNS = (
+    ("PQ", "pq"),
+    ("PQ th", "pq_th"),
+    ("PQ st", "pq_st"),
+    ("SQ", "sq"),
+    ("RQ", "rq"),
+    ("mIoU", "miou"),
+    ("scene PQ", "pq_scene"),
+    ("id cons.", "id_consistency"),
+    ("ATE cm", "ate_rmse_cm"),
+    ("lift s/fr", "lifting_s"),
+    ("s/fr", "frame_s"),
+)
 
 
 def _merge(a: dict, b: dict) -> dict:
@@ -52,21 +75,66 @@ def _merge(a: dict, b: dict) -> dict:
     return out
 
 
-def _row(name: str, scores: dict, seconds: float | None = None) -> str:
-    cells = [f"{scores[k]:.1f}" if isinstance(scores.get(k), (int, float)) else "-" for k in KEYS]
-    return f"| {name} | " + " | ".join(cells) + f" | {'-' if seconds is None else f'{seconds:.0f}'} |"
+def _config(variant: str, preset: str, base: dict, budget: str):
+    if variant == "paper":
+        return load_config(path=PAPER_TOML, preset=preset, overrides=base, budget="paper")
+    return load_config(preset=preset, overrides=_merge(base, VARIANTS[variant]), budget=budget)
+
+
+def _scenes(args, out: Path) -> list[tuple[str, Path]]:
+    """[(noise label, scene folder)]."""
+    if args.scene:
+        return [("-", Path(args.scene))]
+    from panotaichi.synth.generate import synth_scene
+
+    scenes = []
+    for level in args.noise.split(","):
+        for seed in args.seeds.split(","):
+            where = out / f"synth_s{seed}_{args.size}_f{args.frames}_n{level}"
+            if not where.exists():
+                synth_scene(where, SynthConfig(seed=int(seed), frames=args.frames, size=args.size, noise=float(level)))
+            scenes.append((level, where))
+    return scenes
+
+
+def _run_variant(scene: Path, variant: str, preset: str, base: dict, budget: str, run_dir: Path) -> dict:
+    cfg = _config(variant, preset, base, budget)
+    if run_dir.exists():  # left by an interrupted invocation: this variant has no result yet
+        shutil.rmtree(run_dir)
+    t0 = time.perf_counter()
+    metrics = run_pipeline(scene, cfg, run_dir, evaluate=False)
+    seconds = time.perf_counter() - t0
+    scores = evaluate_run(run_dir, scene, cfg.reader, cfg.eval, progress=False)
+    per_frame = metrics.get("seconds_per_frame") or {}
+    frames = max(int(metrics.get("frames") or 1), 1)
+    return {**scores, "seconds": seconds, "frame_s": seconds / frames, "lifting_s": per_frame.get("lifting")}
+
+
+def _table(rows: dict[str, list[dict]]) -> str:
+    head = "| variant | " + " | ".join(c for c, _ in COLUMNS) + " | runs |"
+    lines = [head, "|---" * (len(COLUMNS) + 2) + "|"]
+    for name, runs in rows.items():
+        cells = []
+        for _, key in COLUMNS:
+            vals = [r[key] for r in runs if isinstance(r.get(key), (int, float))]
+            cells.append(f"{statistics.mean(vals):.{2 if key.endswith('_s') else 1}f}" if vals else "-")
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {len(runs)} |")
+    return "\n".join(lines)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True, help="folder for scenes, runs and results.json")
     ap.add_argument("--scene", help="an existing scene instead of synthetic ones")
-    ap.add_argument("--noise", default="1,2", help="comma list of synthetic label-noise levels")
-    ap.add_argument("--frames", type=int, default=40)
-    ap.add_argument("--size", default="128x96")
-    ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {list(VARIANTS)}")
+    ap.add_argument("--seeds", default="0,1,2", help="comma list of synthetic scene seeds")
+    ap.add_argument("--noise", default="0.7,1.0", help="comma list of synthetic label-noise levels")
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--size", default="320x240")
+    ap.add_argument("--variants", default="default,paper", help=f"comma list of {list(VARIANTS)}")
+    ap.add_argument("--sequential", action="store_true", help="run the stages in one thread")
     ap.add_argument("--gt-poses", action="store_true", help="map at the ground-truth poses (no tracking)")
+    ap.add_argument("--budget", default="auto", choices=("auto", "cpu", "paper"), help="as stream's")
+    ap.add_argument("--eval-every", type=int, default=5, help="score every N-th frame")
     ap.add_argument("--arch", default="cpu", choices=backend.ARCHES)
     ap.add_argument("--set", action="append", default=[], help="config override SECTION.FIELD=VALUE")
     args = ap.parse_args(argv)
@@ -74,55 +142,36 @@ def main(argv=None) -> int:
     bad = [v for v in variants if v not in VARIANTS]
     if bad:
         raise UserError(f"unknown variant(s) {bad}; choose from {list(VARIANTS)}")
-    backend.init(arch=args.arch)
+    info = backend.init(arch=args.arch)
+    budget = args.budget if args.budget != "auto" else ("cpu" if info.arch == "cpu" else "paper")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    base = parse_set(args.set)
+    base = _merge(parse_set(args.set), {"eval": {"eval_every": args.eval_every}})
     if args.gt_poses:
         base = _merge(base, {"tracking": {"use_gt_poses": True}})
-
-    scenes = []
-    if args.scene:
-        scenes.append(Path(args.scene))
-    else:
-        from panotaichi.synth.generate import synth_scene
-
-        for level in args.noise.split(","):
-            where = out / f"synth_s{args.seed}_{args.size}_f{args.frames}_n{level}"
-            if not where.exists():
-                synth_scene(where, SynthConfig(seed=args.seed, frames=args.frames, size=args.size, noise=float(level)))
-            scenes.append(where)
+    if args.sequential:
+        base = _merge(base, {"pipeline": {"sequential": True}})
 
     results_path = out / "results.json"
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
-    for scene in scenes:
-        layout = detect_layout(scene)
-        preset = "synthetic" if not args.scene else layout
+    tables: dict[str, dict[str, list[dict]]] = {}
+    for level, scene in _scenes(args, out):
+        preset = "synthetic" if not args.scene else detect_layout(scene)
         res = results.setdefault(scene.name, {})
-        cfg0 = load_config(preset=preset, overrides=base)
         if "pseudo" not in res:
-            res["pseudo"] = evaluate_labels(scene, "pred", cfg0.reader, cfg0.eval)
+            cfg0 = _config("default", preset, base, budget)
+            res["pseudo"] = evaluate_labels(scene, "pred", cfg0.reader, cfg0.eval, progress=False)
         for v in variants:
-            if v in res:
-                continue  # done by an earlier, interrupted invocation
-            cfg = load_config(preset=preset, overrides=_merge(base, VARIANTS[v]))
-            run_dir = out / f"{scene.name}_{v}"
-            if run_dir.exists():  # left by an interrupted invocation: this variant has no result yet
-                shutil.rmtree(run_dir)
-            t0 = time.perf_counter()
-            metrics = run_pipeline(scene, cfg, run_dir, evaluate=False)
-            seconds = time.perf_counter() - t0
-            scores = evaluate_run(run_dir, scene, cfg.reader, cfg.eval)
-            res[v] = {**scores, "seconds": seconds, "seconds_per_frame": metrics.get("seconds_per_frame")}
-            results_path.write_text(json.dumps(results, indent=1, default=float))
-        results_path.write_text(json.dumps(results, indent=1, default=float))
-
-    for scene, res in results.items():
-        print(f"\n### {scene}\n")
-        print("| labels | " + " | ".join(KEYS) + " | s |")
-        print("|---" * (len(KEYS) + 2) + "|")
-        for name, scores in res.items():
-            print(_row(name, scores, scores.get("seconds")))
+            if v not in res:  # else done by an earlier, interrupted invocation
+                print(f"{scene.name}: {v} ...", file=sys.stderr, flush=True)
+                res[v] = _run_variant(scene, v, preset, base, budget, out / f"{scene.name}_{v}")
+                results_path.write_text(json.dumps(results, indent=1, default=float))
+        for name in ["pseudo"] + variants:
+            tables.setdefault(level, {}).setdefault(name, []).append(res[name])
+    results_path.write_text(json.dumps(results, indent=1, default=float))
+    for level, rows in tables.items():
+        print(f"\n### noise {level}: means over {len(rows['pseudo'])} scene(s), {args.frames} frames {args.size}\n")
+        print(_table(rows))
     return 0
 
 

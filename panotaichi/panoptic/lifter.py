@@ -4,8 +4,9 @@ After each mapping step the pipeline hands `lift` the keyframe window just optim
 frame first, then the keyframes that overlap it most). Its first `stl.frames` views (T) with
 pseudo-labels are refined by STL (`panotaichi.stl`), then the Gaussians' semantic parameters
 (embedding, semantic radius, semantic opacity) and the panoptic head are optimised for a few
-iterations on those T frames: each iteration renders the semantic layer of one of them (round
-robin) and applies the matched CE + dice + focal losses of Eq. 13 (the colour and depth terms
+iterations on those T frames: each iteration renders the semantic layer of `views_per_step` of
+them (taken in turn; 0: all T, Eq. 13's mean) and applies the matched CE + dice + focal losses
+of Eq. 13 at `sample_pixels` of each view's labelled pixels (0: all) (the colour and depth terms
 are the mapping stage's). The first `warmup_frames` frames get `warmup_iterations` each.
 
 `render_panoptic(pose)` renders the semantic layer, runs the head and MaskFormer's panoptic
@@ -26,7 +27,7 @@ from panotaichi.kernels.config import TILE
 from panotaichi.map.gaussians import GaussianMap
 from panotaichi.panoptic.head import PanopticHead
 from panotaichi.panoptic.inference import panoptic_inference
-from panotaichi.panoptic.matching import LossWeights, matched_loss
+from panotaichi.panoptic.matching import LossWeights, MatchedLoss, matched_loss
 from panotaichi.slam.pose import world_to_camera
 from panotaichi.map.render import render_snapshot
 from panotaichi.stl import SpatialTemporalLifting
@@ -52,6 +53,7 @@ class _Target(NamedTuple):
     classes: torch.Tensor  # (G,) class index
     tile: torch.Tensor  # (L,) flat index of each pixel's render tile
     occupied: torch.Tensor  # (M,) the tiles holding labelled pixels
+    weight: torch.Tensor | None  # (L,) soft target value of each pixel's segment (None: 1)
 
 
 class PanopticLifter:
@@ -77,7 +79,9 @@ class PanopticLifter:
         self._opt: torch.optim.Adam | None = None
 
     # -- training -------------------------------------------------------------------------------
-    def _target(self, labels: PanopticLabels, pose: np.ndarray) -> _Target | None:
+    def _target(self, labels: PanopticLabels, pose: np.ndarray, confidence: np.ndarray | None = None) -> _Target | None:
+        """The training target of one view; `confidence` (H,W) the STL vote share of each pixel's
+        label, used as its soft target value with `stl.soft`."""
         flat = labels.ids.reshape(-1).astype(np.int64)
         order, classes = [], []
         for sid, seg in sorted(labels.segments.items()):
@@ -108,6 +112,7 @@ class PanopticLifter:
             torch.tensor(np.array(classes)[kept], dtype=torch.long, device=dev),
             torch.from_numpy(tile).to(dev),
             torch.from_numpy(np.unique(tile)).to(dev),
+            None if confidence is None else torch.from_numpy(confidence.reshape(-1)[pixels].astype(np.float32)).to(dev),
         )
 
     def _semantic_optimizer(self) -> torch.optim.Adam:
@@ -144,6 +149,8 @@ class PanopticLifter:
         With sample_tiles < 1 the pixels are drawn from a random share of the labelled tiles and
         only those tiles are rendered: the render is most of a step's cost."""
         pc = self.cfg.panoptic
+        if pc.sample_pixels == 0:  # every labelled pixel, the whole view
+            return torch.arange(len(tgt.pixels), device=self.device), None
         if pc.sample_tiles >= 1.0:
             return torch.randperm(len(tgt.pixels), generator=self.gen)[: pc.sample_pixels].to(self.device), None
         m = len(tgt.occupied)
@@ -155,25 +162,33 @@ class PanopticLifter:
         pick = cand[torch.randperm(len(cand), generator=self.gen)[: pc.sample_pixels].to(self.device)]
         return pick, mask
 
-    def _step(self, tgt: _Target):
+    def _view_loss(self, tgt: _Target) -> MatchedLoss:
+        """The matched losses of one view at the pixels `_sample` draws; caller holds the lock."""
         pick, tiles = self._sample(tgt)
         pixels, segment = tgt.pixels[pick], tgt.segment[pick]
+        out = self._render_semantic(tgt.pose, tiles)
+        sem = out.semantic.reshape(-1, 3)[pixels]  # (P,3)
+        mask_logits, class_logits = self.head(sem)
+        masks = torch.zeros(len(pixels), len(tgt.classes), device=self.device)
+        value = 1.0 if tgt.weight is None or not self.cfg.stl.soft else tgt.weight[pick]
+        masks[torch.arange(len(pixels), device=self.device), segment] = value
+        return matched_loss(mask_logits, class_logits, masks, tgt.classes, self.weights)
+
+    def _step(self, targets: list[_Target]) -> tuple[torch.Tensor, ...] | None:
+        """One optimiser step on the mean loss of `targets`' views (Eq. 13's 1/T sum); returns
+        the (total, ce, dice, focal) means, or None on an empty map."""
         with self.gmap.lock:
             if self.gmap.n == 0:
                 return None
             opt = self._semantic_optimizer()
-            out = self._render_semantic(tgt.pose, tiles)
-            sem = out.semantic.reshape(-1, 3)[pixels]  # (P,3)
-            mask_logits, class_logits = self.head(sem)
-            masks = torch.zeros(len(pixels), len(tgt.classes), device=self.device)
-            masks[torch.arange(len(pixels), device=self.device), segment] = 1.0
-            loss = matched_loss(mask_logits, class_logits, masks, tgt.classes, self.weights)
+            losses = [self._view_loss(t) for t in targets]
+            terms = tuple(sum(getattr(x, k) for x in losses) / len(losses) for k in ("total", "ce", "dice", "focal"))
             opt.zero_grad(set_to_none=True)
             self.head_opt.zero_grad(set_to_none=True)
-            loss.total.backward()
+            terms[0].backward()
             opt.step()
             self.head_opt.step()
-        return loss
+        return terms
 
     def lift(self, window: list[tuple[Frame, np.ndarray]]) -> LiftStats:
         """Run STL on the window's first T labelled views, then optimise semantics + head on them."""
@@ -187,10 +202,12 @@ class PanopticLifter:
         if self.stl is not None:
             res = self.stl(views)
             stl_s = res.seconds
-            labels = res.labels
+            labels, confidence = res.labels, res.confidence
         else:
-            labels = [f.pseudo_labels for f, _ in views]
-        targets = [t for t in (self._target(lab, p) for lab, (_, p) in zip(labels, views)) if t is not None]
+            labels, confidence = [f.pseudo_labels for f, _ in views], [None] * len(views)
+        targets = [
+            t for t in (self._target(lab, p, c) for lab, (_, p), c in zip(labels, views, confidence)) if t is not None
+        ]
         warm = len(self.seen) < pc.warmup_frames
         self.seen.update(f.index for f, _ in views)
         if not targets:
@@ -199,11 +216,13 @@ class PanopticLifter:
         sums = np.zeros(4)
         done = 0
         order = torch.randperm(len(targets), generator=self.gen).tolist()
+        per_step = pc.views_per_step or len(targets)
         for it in range(iterations):
-            loss = self._step(targets[order[it % len(order)]])
-            if loss is None:
+            picked = [targets[order[(it * per_step + v) % len(order)]] for v in range(min(per_step, len(targets)))]
+            terms = self._step(picked)
+            if terms is None:
                 break
-            sums += [t.item() for t in (loss.total, loss.ce, loss.dice, loss.focal)]
+            sums += [t.item() for t in terms]
             done += 1
         mean = sums / max(done, 1)
         return LiftStats(
