@@ -17,37 +17,22 @@ kept as `recording.partK.rrd` and merged back into `recording.rrd` at the end (r
 
 from __future__ import annotations
 
-import errno
-import json
 import sys
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 from tqdm import tqdm
 
 from panotaichi.config import Config, save_config
-from panotaichi.atomic import write_bytes
 from panotaichi.errors import OutputError, UserError
-from panotaichi.eval.report import write_render
 from panotaichi.io import open_scene
-from panotaichi.io.labels import PanopticWriter
-from panotaichi.map import save_ply
+from panotaichi.io.scene_record import write_record
 from panotaichi.pipeline.checkpoint import save_checkpoint
-from panotaichi.pipeline.folder import (
-    RRD,
-    check_writable,
-    clear_run,
-    holds_a_run,
-    low_on_space,
-    make_run_dir,
-    resume_point,
-    say,
-)
+from panotaichi.pipeline.finish import Outcome, finish_run
+from panotaichi.pipeline.folder import RRD, say
 from panotaichi.pipeline.runner import Runner, StageError, parse_fail_at
-from panotaichi.io.scene_record import check_resume, scene_record, write_record
 from panotaichi.pipeline.signals import Terminated, shielded
 from panotaichi.pipeline.stages import (
     LiftingStage,
@@ -57,11 +42,10 @@ from panotaichi.pipeline.stages import (
     SegmentationStage,
     TrackingStage,
     Trajectory,
-    to_numpy,
 )
+from panotaichi.pipeline.start import RunStart, SceneFacts, make_lifter, offset_frames, prepare_folder, slice_after
 from panotaichi.record.mcap_writer import McapRecorder
-from panotaichi.record.parts import merge_parts, set_aside
-from panotaichi.record.readback import has_footer
+from panotaichi.record.parts import set_aside
 from panotaichi.record.rerun_recorder import RerunRecorder
 
 
@@ -89,22 +73,6 @@ def default_labeler(cfg: Config):
     return FrameLabeler(make_segmenter(cfg.segment), stuff_enabled(cfg.segment))
 
 
-def _slice_after(cfg: Config, done: int) -> Config:
-    """The reader options that start after the first `done` frames of the sliced sequence."""
-    r = cfg.reader
-    return replace(
-        cfg,
-        reader=replace(
-            r, start=r.start + done * r.stride, max_frames=max(r.max_frames - done, 0) if r.max_frames else 0
-        ),
-    )
-
-
-def _offset_frames(scene, offset: int):
-    for f in scene:
-        yield f.with_(index=f.index + offset) if offset else f
-
-
 def run(
     scene_dir: str | Path,
     cfg: Config,
@@ -125,114 +93,10 @@ def run(
     intrinsics)`, `lifter_factory(cfg, intrinsics, categories, gmap) -> (lifter or None, reason)`
     and `labeler_factory(cfg)` (with `segment.segmenter` set) build the stage objects.
     """
-    start = _Start.check(Path(run_dir), cfg, resume, force)
-    facts = _SceneFacts.read(scene_dir, cfg, labeler_factory)
+    start = RunStart.check(Path(run_dir), cfg, resume, force)
+    facts = SceneFacts.read(scene_dir, cfg, labeler_factory)
     ctx = RunContext.open(start, facts, core_factory, lifter_factory, progress)
     return ctx.stream(evaluate)
-
-
-@dataclass(frozen=True)
-class _Start:
-    """Where a run starts: its folder, its settings, the checkpoint it resumes (or None)."""
-
-    run_dir: Path
-    cfg: Config
-    force: bool
-    ck: dict | None
-
-    @staticmethod
-    def check(run_dir: Path, cfg: Config, resume: bool, force: bool) -> "_Start":
-        parse_fail_at(cfg.pipeline.fail_at)  # a bad test hook fails before anything is written
-        if resume and force:
-            raise UserError("--resume continues a run and --force starts it over: pass one of them", run_dir)
-        if not resume and holds_a_run(run_dir) and not force:
-            raise UserError(
-                "holds a run already: pass --resume to continue it, --force to start it over, or another --out", run_dir
-            )
-        return _Start(run_dir, cfg, force, resume_point(run_dir) if resume else None)
-
-    @property
-    def rows(self) -> list:
-        return self.ck["rows"] if self.ck else []
-
-    @property
-    def offset(self) -> int:
-        """Frames done before this invocation."""
-        return self.rows[-1][0] + 1 if self.rows else 0
-
-
-@dataclass(frozen=True)
-class _SceneFacts:
-    """What the run needs to know of its scene before the stages are built."""
-
-    scene_dir: str | Path
-    total: int
-    intrinsics: object
-    stored: object
-    categories: dict | None
-    has_gt: bool
-    has_labels: bool
-    reads_labels: bool  # the scene's own pseudo-labels are read (not segmenting, panoptic on)
-    record: dict  # scene.json's contents
-    labeler: object | None
-
-    @staticmethod
-    def read(scene_dir, cfg: Config, labeler_factory) -> "_SceneFacts":
-        segmenting = bool(cfg.segment.segmenter) and cfg.panoptic.enabled
-        labeler = labeler_factory(cfg) if segmenting else None
-        reads_labels = cfg.panoptic.enabled and not segmenting
-        full = open_scene(scene_dir, cfg.reader, pseudo_labels=reads_labels)
-        categories = labeler.categories if segmenting else full.categories
-        try:
-            return _SceneFacts(
-                scene_dir,
-                len(full),
-                full.intrinsics,
-                full.stored,
-                categories,
-                full.has_poses,
-                full.has_pseudo_labels or segmenting,
-                reads_labels,
-                scene_record(full, scene_dir, categories),
-                labeler,
-            )
-        finally:
-            full.close()
-
-
-def _prepare_folder(start: _Start, facts: _SceneFacts) -> None:
-    """Every check that can refuse the run, then the folder made (cleared with --force)."""
-    run_dir, cfg = start.run_dir, start.cfg
-    if start.ck is not None:
-        check_resume(run_dir, facts.record)
-    if cfg.record.mcap:
-        check_writable(Path(cfg.record.mcap), "--mcap")
-    if start.force:
-        clear_run(run_dir)
-    make_run_dir(run_dir)
-    if start.ck is not None and start.offset >= facts.total and _finished(run_dir):
-        raise UserError(f"the run is complete already ({len(start.rows)} frames): nothing to resume", run_dir)
-
-
-def _finished(run_dir: Path) -> bool:
-    """metrics.json says complete. A run whose checkpoint holds every frame without it died
-    writing its outputs: resuming it writes them."""
-    try:
-        return json.loads((run_dir / "metrics.json").read_text()).get("status") == "complete"
-    except (OSError, ValueError, AttributeError):
-        return False
-
-
-def _make_lifter(cfg: Config, facts: _SceneFacts, core, lifter_factory):
-    """(the lifter or None, why there is none or None)."""
-    if not cfg.panoptic.enabled:
-        return None, "panoptic lifting is off (--no-panoptic)"
-    if not facts.has_labels:
-        return None, (
-            f"the scene has no pseudo-labels ({Path(facts.scene_dir) / 'panoptic_pred'}/); "
-            f"--segment yolov5s-seg (or `panotaichi label`) makes them"
-        )
-    return lifter_factory(cfg, facts.intrinsics, facts.categories, core.gmap)
 
 
 @dataclass
@@ -240,8 +104,8 @@ class RunContext:
     """One invocation of `run`, opened (state restored, recorders and stages built), streamed
     through the Runner, and finished (everything written however it ended)."""
 
-    start: _Start
-    facts: _SceneFacts
+    start: RunStart
+    facts: SceneFacts
     core: object
     lifter: object | None
     why: str | None  # why the run is geometry only, or None
@@ -257,11 +121,11 @@ class RunContext:
     scene: object | None = None  # the scene being streamed, once opened
 
     @staticmethod
-    def open(start: _Start, facts: _SceneFacts, core_factory, lifter_factory, progress: bool) -> "RunContext":
-        _prepare_folder(start, facts)
+    def open(start: RunStart, facts: SceneFacts, core_factory, lifter_factory, progress: bool) -> "RunContext":
+        prepare_folder(start, facts)
         run_dir, cfg, ck = start.run_dir, start.cfg, start.ck
         core = core_factory(cfg, facts.intrinsics)
-        lifter, why = _make_lifter(cfg, facts, core, lifter_factory)
+        lifter, why = make_lifter(cfg, facts, core, lifter_factory)
         if why:
             say(f"geometry only: {why}")
         if ck:
@@ -340,11 +204,11 @@ class RunContext:
         if offset >= self.facts.total:
             return
         self.scene = open_scene(
-            self.facts.scene_dir, _slice_after(cfg, offset).reader, pseudo_labels=self.facts.reads_labels
+            self.facts.scene_dir, slice_after(cfg, offset).reader, pseudo_labels=self.facts.reads_labels
         )
         self.scene.keep_stored_color = self.labels_out is not None
         Runner(
-            _offset_frames(self.scene, offset),
+            offset_frames(self.scene, offset),
             self.stages,
             sequential=cfg.pipeline.sequential,
             queue_size=cfg.pipeline.queue_size,
@@ -378,11 +242,11 @@ class RunContext:
             raise
         finally:
             self._close_labels()
-            outcome = _Outcome(
+            outcome = Outcome(
                 status, time.perf_counter() - t0, offset, self.skipped(), evaluate and status == "complete"
             )
             with shielded():
-                metrics = self.finish(outcome)
+                metrics = finish_run(self, outcome)
             if self.scene is not None:
                 self.scene.close()
         if metrics.get("write_failures"):
@@ -401,120 +265,3 @@ class RunContext:
                 self.labels_out.close()
             except OSError as e:  # panoptic.json keeps the frames of its last flush
                 say(f"warning: could not write {self.labels_out.folder}: {e}")
-
-    # -- at the end -----------------------------------------------------------------------------
-    def finish(self, outcome: "_Outcome") -> dict:
-        """Everything that must reach the disk however the run ended; each step on its own. What
-        could not be written is listed in metrics["write_failures"]."""
-        out = _Attempts(self.start.run_dir)
-        run_dir, cfg, rows = self.start.run_dir, self.start.cfg, self.trajectory.rows
-        out.attempt("the checkpoint", self.checkpoint)
-        if rows:
-            out.attempt("map.ply", lambda: save_ply(self.core.gmap, run_dir / "map.ply"))
-        if outcome.status == "complete" and rows:
-            out.attempt(
-                "the final renders",
-                lambda: _final_outputs(
-                    run_dir, cfg, self.core, self.lifter, self.trajectory, self.facts.categories, self.progress
-                ),
-            )
-        metrics = self._metrics(outcome)
-        if outcome.evaluate:
-
-            def score():
-                from panotaichi.eval.report import evaluate_run, json_ready
-
-                metrics["eval"] = json_ready(
-                    evaluate_run(run_dir, self.facts.scene_dir, cfg.reader, cfg.eval, progress=self.progress)
-                )
-
-            out.attempt("the evaluation", score)
-        out.attempt(
-            "metrics.json",
-            lambda: write_bytes(run_dir / "metrics.json", (json.dumps(metrics, indent=2) + "\n").encode()),
-        )
-        self._close_recordings(outcome.status, metrics, out)
-        if out.failed:
-            metrics["write_failures"] = out.failed
-            metrics["disk_full"] = out.disk_full or low_on_space(run_dir)
-        return metrics
-
-    def _metrics(self, outcome: "_Outcome") -> dict:
-        rows, record = self.trajectory.rows, self.record
-        done, seconds = len(rows) - outcome.offset, outcome.seconds
-        metrics = {
-            "status": outcome.status,
-            "frames": len(rows),
-            "frames_this_session": done,
-            "skipped_frames": outcome.skipped,
-            "seconds": seconds,
-            "fps": done / seconds if seconds > 0 else None,
-            "sequential": self.start.cfg.pipeline.sequential,
-            "seconds_per_frame": {st: float(np.mean(v)) for st, v in record.seconds.items()},
-            "gaussians": int(self.core.gmap.n),
-            "panoptic": self.lifter is not None,
-        }
-        if record.ate_cm is not None:
-            metrics["ate_rmse_cm_online"] = record.ate_cm
-        return metrics
-
-    def _close_recordings(self, status: str, metrics: dict, out: "_Attempts") -> None:
-        recorder = self.recorder
-        recorder.event(f"run {status}: {len(self.trajectory.rows)} frames, {metrics['gaussians']} Gaussians")
-        recorder.close()
-        complete = has_footer(recorder.path)
-        if recorder.warning:
-            say(f"warning: {recorder.warning}" + (f" (the file {recorder.path} is complete)" if complete else ""))
-        if not complete:
-            out.failed.append(f"{RRD} (cut short)")
-        if self.mcap is not None:
-            out.attempt("the MCAP", self.mcap.close)
-        merge_warning = merge_parts(self.start.run_dir)
-        if merge_warning:
-            say(f"warning: {merge_warning}")
-
-
-@dataclass(frozen=True)
-class _Outcome:
-    """How this invocation of `run` went (a resumed run has one per resume)."""
-
-    status: str  # complete | interrupted | failed
-    seconds: float
-    offset: int  # frames done before this invocation
-    skipped: int  # bad frames passed over, since the run began
-    evaluate: bool
-
-
-class _Attempts:
-    """Output steps run one by one, each failure noted (one failed output must not cost the others)."""
-
-    def __init__(self, run_dir: Path):
-        self.run_dir = run_dir
-        self.failed: list[str] = []
-        self.disk_full = False
-
-    def attempt(self, what: str, fn) -> None:
-        try:
-            fn()
-        except Exception as e:
-            say(f"warning: could not write {what}: {type(e).__name__}: {e}")
-            self.failed.append(what)
-            # torch reports a full disk as a bare position mismatch: ask the file system too.
-            self.disk_full = self.disk_full or getattr(e, "errno", None) == errno.ENOSPC or low_on_space(self.run_dir)
-
-
-def _final_outputs(run_dir, cfg, core, lifter, trajectory, categories, progress) -> None:
-    """Render the final map at every evaluated frame's estimated pose: renders/ and panoptic/."""
-    every = max(cfg.eval.eval_every, 1)
-    picks = [r for r in trajectory.rows if r[0] % every == 0]
-    writer = PanopticWriter(run_dir / "panoptic", categories, flush_every=25) if lifter is not None else None
-    for index, name, _, pose in tqdm(
-        picks, desc="final renders", unit="frame", file=sys.stderr, disable=not progress, leave=False
-    ):
-        out = core.render(pose, layers="color")
-        write_render(run_dir, name, np.clip(to_numpy(out.color), 0, 1), to_numpy(out.depth))
-        if writer is not None:
-            ids, segments = lifter.render_panoptic(pose)
-            writer.write(name, ids, segments, image_id=index)
-    if writer is not None:
-        writer.close()
