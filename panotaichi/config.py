@@ -137,7 +137,7 @@ class STLConfig:
     min_overlap: float = 0.5  # share of a segment's already-labelled voxels a track needs to claim it
     min_pixels: int = 20  # and at least this many pixels
     fill_void: bool = True  # void pixels with depth take their voxel's label
-    stuff_by_class: bool = True  # a stuff segment joins its class's one track, not the voxels' track
+    stuff_by_class: bool = False  # a stuff segment joins its class's one track, not the voxels' track
     soft: bool = False  # targets weighted by the voxel's vote share (Eq. 12's mean) instead of 0/1
 
 
