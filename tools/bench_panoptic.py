@@ -8,8 +8,8 @@ the defaults:
 
     default      stream's defaults
     paper        --budget paper --config configs/paper.toml (PanoSLAM as written)
-    persistent   STL's voxel memory over the whole sequence instead of each window's T frames
-    stuff_voxel  stuff segments join the voxels' track, as things do, not their class's track
+    window       STL over each window's T frames only (the paper's), no memory over the sequence
+    stuff_class  a stuff segment joins its class's one track, not the track of its voxels
     soft         targets weighted by the voxel vote share (Eq. 12's mean)
     conf08       inference keeps regions above confidence 0.8 (MaskFormer's) instead of 0.5
     nostl        the raw per-frame pseudo-labels, no STL
@@ -46,8 +46,8 @@ PAPER_TOML = Path(__file__).resolve().parents[1] / "configs" / "paper.toml"
 VARIANTS: dict[str, dict] = {
     "default": {},
     "paper": {},  # --budget paper + configs/paper.toml, see _config
-    "persistent": {"stl": {"persistent": True}},
-    "stuff_voxel": {"stl": {"stuff_by_class": False}},
+    "window": {"stl": {"persistent": False}},
+    "stuff_class": {"stl": {"stuff_by_class": True}},
     "soft": {"stl": {"soft": True}},
     "conf08": {"panoptic": {"confidence_threshold": 0.8}},
     "nostl": {"stl": {"enabled": False}},

@@ -18,9 +18,11 @@ first, through a voxel label memory:
    2D model that splits an object in one view is merged by the views that do not.
 3. Voxels the frame reaches first take its tracks.
 
-Stuff is simpler (`stuff_by_class`): a stuff class is one segment per scene, so a stuff segment
-joins its class's one track. By voxels it would join whatever track saw those voxels first, and
-a rug the first view called floor would stay floor for good.
+With `stuff_by_class` a stuff segment joins its class's one track instead (a stuff class is one
+segment per scene): by voxels it joins whatever track saw those voxels first, so a rug the first
+view called floor stays floor. It is off by default: a view that gives a whole stuff segment the
+wrong class then votes for the wrong track everywhere, and the map came out worse with it
+(docs/PANOPTIC.md).
 
 Then every voxel votes and each pixel takes its voxel's winner; void pixels with depth take it
 too, so labels seen in one view fill holes of another. A view casts one vote per track it shows
