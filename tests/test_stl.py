@@ -238,3 +238,27 @@ def test_stuff_segment_keeps_its_class_track_where_another_stuff_class_was_seen_
         assert (sem[:, 2:18] == 2).all() and (sem[:, 22:] == 1).all()  # 3 rug views outvote 1 wall view
     else:
         assert (sem[:, 2:18] == 1).all()  # the rug was absorbed by the wall's track
+
+
+@pytest.mark.parametrize("split", [True, False])
+def test_two_things_the_first_view_merged_are_split_by_the_views_that_do_not(split):
+    # world: a chair on columns < 20, another on columns >= 20. The first view labels both one
+    # segment; the next three label them apart. With the split, the later views' votes and the
+    # first view's votes in the second chair's voxels go to a track of its own.
+    views = [_plane_view(0, np.full((30, 40), 3), {3: 6}, 0)]
+    for t in (1, 2, 3):
+        ids = np.where(np.arange(40) < 20, 10 + t, 20 + t)[None].repeat(30, 0)
+        views.append(_plane_view(0, ids, {10 + t: 6, 20 + t: 6}, t))
+    stl = SpatialTemporalLifting(STLConfig(persistent=True, min_pixels=5, split_merged=split), CATS)
+    for view in views:
+        res = stl([view])
+    ids = res.labels[0].ids
+    left, right = np.unique(ids[:, 2:18]), np.unique(ids[:, 22:38])
+    assert len(left) == 1 and len(right) == 1
+    assert (left[0] != right[0]) == split  # without the split the first view's merge lasts
+    if split:  # the earlier views' votes in the second chair's voxels moved with it
+        assert (res.confidence[0][:, 22:38] == 1.0).all()
+    state = stl.state_dict()
+    again = SpatialTemporalLifting(STLConfig(persistent=True, min_pixels=5, split_merged=split), CATS)
+    again.load_state_dict(state)
+    assert again.split_evidence == stl.split_evidence

@@ -296,6 +296,19 @@ class VoteTable:
         )
         backend.launch(_count, self.pairs.lookup(triples >> _VIEW_BITS), weights[view].contiguous(), self.votes)
 
+    def move(self, voxels: torch.Tensor, old: int, new: int) -> None:
+        """Hand the votes and pixels for label `old` in `voxels` (V,) int64 slots to label `new`."""
+        if len(voxels) == 0:
+            return
+        voxels = voxels.to(self.device, torch.int64)
+        dst = self._insert_pairs((voxels << _LABEL_BITS) | new)  # first: growth re-slots the pairs
+        src = self.pairs.lookup((voxels << _LABEL_BITS) | old)
+        has = src >= 0
+        src, dst = src[has], dst[has]
+        for counts in (self.votes, self.pixels):
+            counts.index_add_(0, dst, counts[src])
+            counts[src] = 0
+
     def winners(self, n_voxels: int) -> tuple[torch.Tensor, torch.Tensor]:
         """(label (n_voxels,) int64, -1 where no votes; share (n_voxels,) float32 = the winner's
         votes / all votes in its voxel)."""

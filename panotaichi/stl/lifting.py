@@ -18,6 +18,11 @@ first, through a voxel label memory:
    2D model that splits an object in one view is merged by the views that do not.
 3. Voxels the frame reaches first take its tracks.
 
+A view that merges two things into one segment opens one track for both, and with the memory
+every later view's segments of either thing join it. With `split_merged` a thing track that
+several segments of one frame join, in more of its frames than it was one segment, splits: the
+smaller segments take new tracks, and their voxels' memory and earlier votes go with them.
+
 With `stuff_by_class` a stuff segment joins its class's one track instead (a stuff class is one
 segment per scene): by voxels it joins whatever track saw those voxels first, so a rug the first
 view called floor stays floor. It is off by default: a view that gives a whole stuff segment the
@@ -97,6 +102,7 @@ class SpatialTemporalLifting:
         self.class_votes: list[dict[int, int]] = []  # per track: category id -> pixels
         self.voted: set[int] = set()  # frames whose votes (voxels and classes) are in
         self.stuff_tracks: dict[int, int] = {}  # stuff category id -> its track
+        self.split_evidence: dict[int, list[int]] = {}  # thing track -> [frames as one segment, as several]
 
     def _new_track(self, isthing: bool) -> int:
         self.track_thing.append(bool(isthing))
@@ -200,10 +206,33 @@ class SpatialTemporalLifting:
             if vote or not self.class_votes[seg_track[j]]:
                 votes = self.class_votes[seg_track[j]]
                 votes[int(cats[j])] = votes.get(int(cats[j]), 0) + int(sizes[j])
+        if vote and self.cfg.split_merged:
+            self._split_merged(seg_track, sizes, things, cats, local, slots)
         out[labelled] = seg_track[local[labelled]]
         first = labelled & (slots >= 0) & (vox_track < 0)
         self.memory[slots[first]] = out[first]
         return out
+
+    def _split_merged(self, seg_track, sizes, things, cats, local, slots) -> None:
+        """A thing track that several segments of one frame joined, in more frames than it was one
+        segment, holds objects a view once merged: the smaller segments leave it for tracks of their
+        own and take the votes of their voxels with them. seg_track (S,) is updated in place."""
+        joined: dict[int, list[int]] = {}
+        for j in np.nonzero(things & (sizes >= self.cfg.min_pixels))[0]:
+            joined.setdefault(int(seg_track[j]), []).append(int(j))
+        for k, segs in joined.items():
+            seen = self.split_evidence.setdefault(k, [0, 0])  # frames it was one segment, several
+            seen[len(segs) > 1] += 1
+            if len(segs) < 2 or seen[1] < 2 or seen[1] <= seen[0]:
+                continue
+            for j in sorted(segs, key=lambda j: -sizes[j])[1:]:
+                new = self._new_track(True)
+                seg_track[j] = new
+                self.class_votes[new] = {int(cats[j]): int(sizes[j])}
+                voxels = np.unique(slots[(local == j) & (slots >= 0)])
+                self.memory[voxels] = new
+                self.votes.move(torch.from_numpy(voxels), k, new)
+            seen[:] = [0, 0]
 
     def state_dict(self) -> dict:
         """The voxel table, votes and memory (meaningful with `persistent`) and the tracks' votes."""
@@ -217,6 +246,7 @@ class SpatialTemporalLifting:
             "track_thing": list(self.track_thing),
             "class_votes": [dict(c) for c in self.class_votes],
             "voted": sorted(self.voted),
+            "split_evidence": {k: list(v) for k, v in self.split_evidence.items()},
         }
 
     def load_state_dict(self, d: dict) -> None:
@@ -228,6 +258,7 @@ class SpatialTemporalLifting:
         self.track_thing = list(d["track_thing"])
         self.class_votes = [dict(c) for c in d["class_votes"]]
         self.voted = set(int(i) for i in d["voted"])
+        self.split_evidence = {int(k): list(v) for k, v in d.get("split_evidence", {}).items()}
 
     def track_class(self, track: int) -> int:
         votes = self.class_votes[track]
