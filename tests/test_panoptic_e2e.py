@@ -33,7 +33,7 @@ def _run(scene_dir, cfg):
         lifter = PanopticLifter(cfg, scene.intrinsics, scene.categories, core.gmap)
         for f in frames:
             res = core.map(f, core.track(f).pose)
-            stats = lifter.lift(res.window)
+            stats = lifter.lift(res.window, res.replay)
             assert stats.iterations > 0 and np.isfinite(stats.loss)
         accs = {
             k: (PanopticAccumulator(scene.categories), ScenePanopticAccumulator(scene.categories))
@@ -113,3 +113,25 @@ def test_tile_sampling_draws_only_from_the_rendered_tiles(tiny_scene):
         assert len(pick) == 200 and len(set(pick.tolist())) == 200
         px = tgt.pixels[pick]
         assert bool(tiles[px // 64 // 16, px % 64 // 16].all())
+
+
+def test_replay_lifts_a_keyframe_from_outside_the_window(tiny_scene):
+    cfg = apply_overrides(
+        Config(),
+        {
+            "tracking": {"use_gt_poses": True},
+            "mapping": {"iterations": 2, "window": 2, "keyframe_every": 1},
+            "panoptic": {"warmup_iterations": 2, "iterations": 3, "num_regions": 16, "replay_views": 1},
+        },
+    )
+    with open_scene(tiny_scene) as scene:
+        core = SlamCore(cfg, scene.intrinsics)
+        lifter = PanopticLifter(cfg, scene.intrinsics, scene.categories, core.gmap)
+        for f in scene:
+            res = core.map(f, f.pose_gt)
+            inside = {fr.index for fr, _ in res.window}
+            # window: the frame and the last keyframe; the keyframes before it are outside
+            assert len(res.replay) == (1 if f.index >= 2 else 0)
+            assert all(fr.index not in inside and fr.index < f.index - 1 for fr, _ in res.replay)
+            stats = lifter.lift(res.window, res.replay)
+            assert stats.frames == len(res.window) + len(res.replay)  # the replayed view is trained on

@@ -180,6 +180,9 @@ def test_stl_makes_inconsistent_views_agree(persistent):
         assert (sem[:, wc >= 31] == 5).all()  # voids filled, bleeding removed
     ids0 = res.labels[0].ids[15, 10]
     assert all(lab.ids[15, 10 - 4 * t] == ids0 for t, lab in enumerate(res.labels))  # same id across views
+    if persistent:  # the memory gives back each view's refined labels without a vote
+        for lab, (frame, pose) in zip(res.labels, views):
+            assert np.array_equal(stl.recall(frame, pose).ids, lab.ids)
     assert res.points == 3 * 30 * 40
 
 

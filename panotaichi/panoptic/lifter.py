@@ -162,6 +162,14 @@ class PanopticLifter:
         pick = cand[torch.randperm(len(cand), generator=self.gen)[: pc.sample_pixels].to(self.device)]
         return pick, mask
 
+    def _recalled(self, frame: Frame, pose: np.ndarray) -> _Target | None:
+        """The target of a replayed keyframe: STL's memory of it, or its pseudo-labels without one."""
+        if frame.pseudo_labels is None:
+            return None
+        if self.stl is not None and self.cfg.stl.persistent:
+            return self._target(self.stl.recall(frame, pose), pose)
+        return self._target(frame.pseudo_labels, pose)
+
     def _view_loss(self, tgt: _Target) -> MatchedLoss:
         """The matched losses of one view at the pixels `_sample` draws; caller holds the lock."""
         pick, tiles = self._sample(tgt)
@@ -190,8 +198,10 @@ class PanopticLifter:
             self.head_opt.step()
         return terms
 
-    def lift(self, window: list[tuple[Frame, np.ndarray]]) -> LiftStats:
-        """Run STL on the window's first T labelled views, then optimise semantics + head on them."""
+    def lift(self, window: list[tuple[Frame, np.ndarray]], replay: list | None = None) -> LiftStats:
+        """Run STL on the window's first T labelled views, then optimise semantics + head on them
+        and on the `replay` views [(Frame, c2w)] (keyframes from elsewhere in the scene, labelled
+        from STL's memory, so that the head does not forget what it learnt there)."""
         start = time.perf_counter()
         pc = self.cfg.panoptic
         views = [(f, p) for f, p in window if f.pseudo_labels is not None][: self.cfg.stl.frames]
@@ -208,6 +218,7 @@ class PanopticLifter:
         targets = [
             t for t in (self._target(lab, p, c) for lab, (_, p), c in zip(labels, views, confidence)) if t is not None
         ]
+        targets += [t for t in (self._recalled(f, p) for f, p in replay or ()) if t is not None]
         warm = len(self.seen) < pc.warmup_frames
         self.seen.update(f.index for f, _ in views)
         if not targets:

@@ -143,7 +143,7 @@ class LiftingStage:
     def process(self, frame: Frame) -> Frame:
         res = frame.results.map
         if self.lifter is not None and res.window:
-            frame.results.lift = self.lifter.lift(res.window)
+            frame.results.lift = self.lifter.lift(res.window, res.replay)
         return frame
 
 

@@ -36,6 +36,7 @@ class MapResult(NamedTuple):
     iterations: int
     seconds: float
     window: list  # [(Frame, c2w (4,4))]: the views optimised, the current frame first
+    replay: list  # [(Frame, c2w)]: `panoptic.replay_views` keyframes drawn from outside the window
 
 
 class SlamCore:
@@ -116,7 +117,18 @@ class SlamCore:
             iterations,
             time.perf_counter() - t0,
             [(v.frame, v.c2w) for v in window],
+            self._replay(window),
         )
+
+    def _replay(self, window: list) -> list:
+        """Keyframes drawn uniformly from those outside the window, for lifting to revisit."""
+        count = self.cfg.panoptic.replay_views if self.cfg.panoptic.enabled else 0
+        inside = {id(v) for v in window}
+        rest = [kf for kf in self.keyframes.views if id(kf) not in inside]
+        if not count or not rest:
+            return []
+        pick = torch.randperm(len(rest), generator=self._gen)[:count].tolist()
+        return [(rest[i].frame, rest[i].c2w) for i in pick]
 
     def _densify(self, view: View) -> int:
         """Add Gaussians where the paper's densification mask (Eq. 5) is set; caller holds the lock."""

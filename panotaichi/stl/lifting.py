@@ -181,6 +181,15 @@ class SpatialTemporalLifting:
             confidence.append(conf.reshape(h, w))
         return LiftResult(labels, confidence, time.perf_counter() - start, kernel_s, int((keys != EMPTY).sum()))
 
+    def recall(self, frame: Frame, pose: np.ndarray) -> PanopticLabels:
+        """The labels the voxel memory holds for a frame's pixels (a frame lifted before, with
+        `persistent`); nothing is associated or voted."""
+        depth = torch.from_numpy(frame.depth[None].astype(np.float32)).to(self.device)
+        c2w = torch.from_numpy(np.asarray(pose, np.float32)[None]).to(self.device)
+        slots = self.table.lookup(voxel_keys(depth, c2w, frame.intrinsics.K, self.cfg.voxel_size)).cpu().numpy()
+        tracks = np.where(slots >= 0, self.memory[np.maximum(slots, 0)], -1)
+        return self._to_labels(tracks.reshape(frame.depth.shape))
+
     def _associate(self, pl: PanopticLabels, slots: np.ndarray, vote: bool) -> np.ndarray:
         """Track of every pixel of one frame (-1 = void); updates the voxel memory and, with
         `vote`, the tracks' class votes."""
