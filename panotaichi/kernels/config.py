@@ -1,4 +1,4 @@
-"""Constants of the pinned splatting math and the frozen config that keys every compiled kernel.
+"""Constants of the splatting math (docs/MATH.md) and the frozen config that keys every compiled kernel.
 
 The constants are the 3DGS conventions; the tests check the kernels against the dense
 twin (reference.py), which reads the same constants, so a change here changes both.
