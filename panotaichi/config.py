@@ -139,7 +139,7 @@ class STLConfig:
     min_pixels: int = 20  # and at least this many pixels
     fill_void: bool = True  # void pixels with depth take their voxel's label
     stuff_by_class: bool = False  # a stuff segment joins its class's one track, not the voxels' track
-    split_merged: bool = False  # a thing track several segments of a frame join, more often than one, splits
+    split_merged: bool = True  # a thing track several segments of a frame join, more often than one, splits
     soft: bool = False  # targets weighted by the voxel's vote share (Eq. 12's mean) instead of 0/1
 
 
