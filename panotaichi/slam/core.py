@@ -117,17 +117,19 @@ class SlamCore:
             iterations,
             time.perf_counter() - t0,
             [(v.frame, v.c2w) for v in window],
-            self._replay(window),
+            self._replay(window, frame.index),
         )
 
-    def _replay(self, window: list) -> list:
-        """Keyframes drawn uniformly from those outside the window, for lifting to revisit."""
+    def _replay(self, window: list, index: int) -> list:
+        """Keyframes drawn uniformly from those outside the window, for lifting to revisit; the
+        draw depends on the frame index only, so it neither moves mapping's random stream nor
+        needs a checkpoint."""
         count = self.cfg.panoptic.replay_views if self.cfg.panoptic.enabled else 0
         inside = {id(v) for v in window}
         rest = [kf for kf in self.keyframes.views if id(kf) not in inside]
         if not count or not rest:
             return []
-        pick = torch.randperm(len(rest), generator=self._gen)[:count].tolist()
+        pick = np.random.default_rng((self.cfg.mapping.seed, index)).permutation(len(rest))[:count]
         return [(rest[i].frame, rest[i].c2w) for i in pick]
 
     def _densify(self, view: View) -> int:
