@@ -297,9 +297,9 @@ def test_slow_lifting_is_shed_in_a_threaded_run(scene, tmp_path):
     from tests.helpers.fakes import FakeLifter
 
     class SlowLifter(FakeLifter):
-        def lift(self, window):
+        def lift(self, window, replay=None):
             time.sleep(0.15)
-            return super().lift(window)
+            return super().lift(window, replay)
 
     for sequential in (False, True):
         made = []

@@ -35,6 +35,7 @@ class FakeMap(NamedTuple):
     iterations: int
     seconds: float
     window: list
+    replay: list = []
 
 
 class FakeLift(NamedTuple):
@@ -104,7 +105,7 @@ class FakeLifter:
         self.cats = sorted(categories)
         self.lifted: list[int] = []
 
-    def lift(self, window) -> FakeLift:
+    def lift(self, window, replay=None) -> FakeLift:
         self.lifted.append(window[0][0].index)
         return FakeLift(0.5, 1, 0.0)
 
