@@ -108,7 +108,7 @@ class PanopticConfig:
     iterations: int = 30  # per lifting call after the warm-up
     no_object_weight: float = 0.1  # CE weight of the no-object class (MaskFormer's eos_coef)
     sample_pixels: int = 4096  # labelled pixels drawn per view and iteration (0: all of them, Eq. 13)
-    replay_views: int = 1  # keyframes from outside the window added to each lifting call's views
+    replay_views: int = 3  # keyframes from outside the window added to each lifting call's views
     views_per_step: int = 1  # of the T views, scored per iteration, taken in turn (0: all T, Eq. 13)
     sample_tiles: float = 1.0  # share of a view's labelled tiles rendered per iteration (1: all)
     min_target_pixels: int = 16  # smaller target segments are ignored
