@@ -29,6 +29,7 @@ from panotaichi.config import Config, save_config
 from panotaichi.errors import OutputError, UserError
 from panotaichi.io import open_scene
 from panotaichi.io.scene_record import write_record
+from panotaichi.memory import release_free_memory
 from panotaichi.pipeline.checkpoint import save_checkpoint
 from panotaichi.pipeline.finish import Outcome, finish_run
 from panotaichi.pipeline.folder import RRD, say
@@ -189,6 +190,7 @@ class RunContext:
         save_checkpoint(
             self.start.run_dir, self.core, self.lifter, self.trajectory.rows, self.recorder.recording_id, self.skipped()
         )
+        release_free_memory()
 
     def _due(self, f) -> bool:
         every = max(self.start.cfg.pipeline.checkpoint_every, 0)
