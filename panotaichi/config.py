@@ -109,6 +109,8 @@ class PanopticConfig:
     no_object_weight: float = 0.1  # CE weight of the no-object class (MaskFormer's eos_coef)
     sample_pixels: int = 4096  # labelled pixels drawn per view and iteration (0: all of them, Eq. 13)
     replay_views: int = 3  # keyframes from outside the window added to each lifting call's views
+    anchor_tracks: bool = True  # bind an STL track to its matched region for good (persistent STL only)
+    anchor_after: int = 3  # frames a track is matched in before it is bound
     views_per_step: int = 1  # of the T views, scored per iteration, taken in turn (0: all T, Eq. 13)
     sample_tiles: float = 1.0  # share of a view's labelled tiles rendered per iteration (1: all)
     min_target_pixels: int = 16  # smaller target segments are ignored
@@ -141,6 +143,8 @@ class STLConfig:
     stuff_by_class: bool = False  # a stuff segment joins its class's one track, not the voxels' track
     split_merged: bool = True  # a thing track several segments of a frame join, more often than one, splits
     soft: bool = False  # targets weighted by the voxel's vote share (Eq. 12's mean) instead of 0/1
+    claim_same_kind: bool = True  # a segment's overlap counts only tracks of its kind (thing / stuff)
+    stuff_class_match: bool = True  # and a stuff segment's only tracks of its class
 
 
 @dataclass(frozen=True)
@@ -346,6 +350,7 @@ AT_LEAST_ONE = {
     "mapping.window",
     "panoptic.num_regions",
     "panoptic.hidden",
+    "panoptic.anchor_after",
     "stl.frames",
     "pipeline.queue_size",
     "eval.eval_every",

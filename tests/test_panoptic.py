@@ -4,7 +4,7 @@ import numpy as np
 import torch
 
 from panotaichi.panoptic import LossWeights, PanopticHead, matched_loss, panoptic_inference, stuff_id
-from panotaichi.panoptic.matching import dice_cost, focal_cost
+from panotaichi.panoptic.matching import Anchors, dice_cost, focal_cost
 
 
 def test_head_shapes():
@@ -54,6 +54,28 @@ def test_matched_loss_is_invariant_to_region_permutation():
     b = matched_loss(mask_logits[:, perm], class_logits[perm], targets, classes, w)
     torch.testing.assert_close(a.total, b.total)
     assert sorted(perm[b.regions].tolist()) == sorted(a.regions.tolist())
+
+
+def test_anchored_pairs_are_kept_and_absent_regions_learn_only_empty_masks():
+    targets, classes, n, k = _case(6)
+    mask_logits, class_logits = _perfect(targets, classes, n, k, [4, 0, 2])
+    mask_logits.requires_grad_(True)
+    class_logits.requires_grad_(True)
+    # target 0 bound to region 1 although region 4 predicts it perfectly; region 5 is bound to
+    # something out of view
+    anchors = Anchors(np.array([1]), np.array([0]), np.array([5]))
+    loss = matched_loss(mask_logits, class_logits, targets, classes, anchors=anchors)
+    assert dict(zip(loss.targets.tolist(), loss.regions.tolist())) == {0: 1, 1: 0, 2: 2}
+    assert float(loss.dice) > 0.3  # region 1's empty mask against target 0
+    loss.total.backward()
+    assert float(class_logits.grad[5].abs().max()) == 0.0  # out of view is not no-object
+    assert float(class_logits.grad[3].abs().max()) > 0.0  # a free unmatched region is
+    # region 5 fires everywhere: its out-of-view mask is pushed down at every pixel
+    mask_logits = torch.full_like(mask_logits, -30.0)
+    mask_logits[:, 5] = 2.0
+    mask_logits.requires_grad_(True)
+    matched_loss(mask_logits, class_logits.detach(), targets, classes, anchors=anchors).total.backward()
+    assert bool((mask_logits.grad[:, 5] > 0).all())
 
 
 def test_costs_match_direct_formulas():

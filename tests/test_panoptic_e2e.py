@@ -89,7 +89,7 @@ def test_paper_mode_lifts_all_pixels_of_all_views_with_soft_targets(tiny_scene):
         window = core.map(frames[0], frames[0].pose_gt).window
         window = core.map(frames[1], frames[1].pose_gt).window
         res = lifter.stl([(f, p) for f, p in sorted(window, key=lambda v: v[0].index)])
-        tgt = lifter._target(res.labels[0], window[0][1], res.confidence[0])
+        tgt = lifter._target(window[0][0].index, res.labels[0], window[0][1], res.confidence[0])
         labelled = int((res.labels[0].ids > 0).sum())
         assert len(tgt.pixels) <= labelled and len(lifter._sample(tgt)[0]) == len(tgt.pixels)
         assert tgt.weight is not None and 0 < float(tgt.weight.min()) <= float(tgt.weight.max()) <= 1
@@ -105,7 +105,7 @@ def test_tile_sampling_draws_only_from_the_rendered_tiles(tiny_scene):
         frame = next(iter(scene))
         core = SlamCore(cfg, scene.intrinsics)
         lifter = PanopticLifter(cfg, scene.intrinsics, scene.categories, core.gmap)
-    tgt = lifter._target(frame.pseudo_labels, np.eye(4))
+    tgt = lifter._target(frame.index, frame.pseudo_labels, np.eye(4))
     assert len(tgt.occupied) == 12  # 64x48 in 16-pixel tiles, every one labelled
     for _ in range(5):
         pick, tiles = lifter._sample(tgt)
@@ -135,3 +135,32 @@ def test_replay_lifts_a_keyframe_from_outside_the_window(tiny_scene):
             assert all(fr.index not in inside and fr.index < f.index - 1 for fr, _ in res.replay)
             stats = lifter.lift(res.window, res.replay)
             assert stats.frames == len(res.window) + len(res.replay)  # the replayed view is trained on
+
+
+def test_a_track_seen_in_enough_frames_keeps_its_region(tiny_scene):
+    cfg = apply_overrides(
+        Config(),
+        {
+            "tracking": {"use_gt_poses": True},
+            "mapping": {"iterations": 2},
+            "panoptic": {"warmup_iterations": 3, "iterations": 3, "num_regions": 16, "anchor_after": 2},
+        },
+    )
+    with open_scene(tiny_scene) as scene:
+        core = SlamCore(cfg, scene.intrinsics)
+        lifter = PanopticLifter(cfg, scene.intrinsics, scene.categories, core.gmap)
+        bound: dict[int, int] = {}
+        for f in scene:
+            res = core.map(f, core.track(f).pose)
+            lifter.lift(res.window, res.replay)
+            assert all(lifter.anchors[t] == r for t, r in bound.items())  # once bound, for good
+            assert len(set(lifter.anchors.values())) == len(lifter.anchors)  # a region per track
+            assert all(len(frames) < 2 for frames in lifter.sightings.values())
+            bound = dict(lifter.anchors)
+        assert len(bound) >= 3  # the scene's stuff and things are seen from every frame
+        state = lifter.state_dict()
+    again = PanopticLifter(cfg, scene.intrinsics, scene.categories, core.gmap)
+    again.load_state_dict(state)
+    assert again.anchors == bound and again.sightings == lifter.sightings
+    paper = apply_overrides(cfg, {"stl": {"persistent": False}})
+    assert not PanopticLifter(paper, scene.intrinsics, scene.categories, core.gmap).anchoring

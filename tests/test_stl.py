@@ -225,22 +225,65 @@ def test_votes_follow_a_voxel_table_rehash():
     assert (before[old_slots] >= 0).all()
 
 
-@pytest.mark.parametrize("by_class", [True, False])
-def test_stuff_segment_keeps_its_class_track_where_another_stuff_class_was_seen_first(by_class):
+@pytest.mark.parametrize("rule", ["by_class", "class_match", "voxels"])
+def test_stuff_segment_keeps_its_class_track_where_another_stuff_class_was_seen_first(rule):
     # the first view calls the whole plane wall; the next three see a rug on its left half. By
-    # voxels the rug segment lies on the wall's track; by class it has a track of its own.
+    # voxels alone the rug segment lies on the wall's track; by class it has a track of its own.
     views = [_plane_view(0, np.full((30, 40), 3), {3: 1}, 0)]
     for t in (1, 2, 3):
         ids = np.where(np.arange(40) < 20, 8, 9)[None].repeat(30, 0)
         views.append(_plane_view(0, ids, {8: 2, 9: 1}, t))
-    stl = SpatialTemporalLifting(STLConfig(persistent=True, min_pixels=5, stuff_by_class=by_class), CATS)
+    cfg = STLConfig(
+        persistent=True,
+        min_pixels=5,
+        stuff_by_class=rule == "by_class",
+        claim_same_kind=rule == "class_match",
+        stuff_class_match=rule == "class_match",
+    )
+    stl = SpatialTemporalLifting(cfg, CATS)
     res = stl(views[:1])
     res = stl(views[1:])
     sem = res.labels[-1].semantic()
-    if by_class:
-        assert (sem[:, 2:18] == 2).all() and (sem[:, 22:] == 1).all()  # 3 rug views outvote 1 wall view
-    else:
+    if rule == "voxels":
         assert (sem[:, 2:18] == 1).all()  # the rug was absorbed by the wall's track
+    else:
+        assert (sem[:, 2:18] == 2).all() and (sem[:, 22:] == 1).all()  # 3 rug views outvote 1 wall view
+    assert all(len(lab.segments) == len({s.category_id for s in lab.segments.values()}) for lab in res.labels)
+
+
+def test_stuff_tracks_of_one_class_are_one_segment_with_one_id_in_every_frame():
+    # two views each see a floor patch the other does not, so STL opens two floor tracks; a third
+    # view sees both patches: one floor segment, with the id the first views' floor had
+    views = [
+        _plane_view(0, np.where(np.arange(40) < 10, 3, 0)[None].repeat(30, 0), {3: 1}, 0),
+        _plane_view(0, np.where(np.arange(40) >= 30, 4, 0)[None].repeat(30, 0), {4: 1}, 1),
+    ]
+    stl = SpatialTemporalLifting(STLConfig(persistent=True, min_pixels=5, fill_void=False), CATS)
+    first = stl(views[:1]).labels[0]
+    stl(views[1:2])
+    cols = np.arange(40)
+    both = _plane_view(0, np.where(cols < 10, 7, np.where(cols >= 30, 8, 0))[None].repeat(30, 0), {7: 1, 8: 1}, 2)
+    last = stl([both]).labels[0]
+    assert len(stl.track_thing) == 2 and not any(stl.track_thing)
+    assert list(last.segments) == list(first.segments) and last.segments[int(first.ids[0, 0])].category_id == 1
+    assert set(np.unique(last.ids[:, :10])) == set(np.unique(last.ids[:, 30:])) == {int(first.ids[0, 0])}
+
+
+@pytest.mark.parametrize("same_kind", [True, False])
+def test_a_thing_on_stuff_seen_first_keeps_one_track(same_kind):
+    # a lamp on world columns 36-42 of a wall. Two views (world columns 0-39) miss it and call its
+    # left part wall; three views (columns 4-43) see it, numbered differently each time. The first
+    # of them gives its new right part a track; in the next ones most of the lamp's known voxels
+    # still carry the wall's track, its own track the rest.
+    views = [_plane_view(0, np.full((30, 40), 3), {3: 1}, t) for t in (0, 1)]
+    for t in (2, 3, 4):
+        wc = _world_columns(4)
+        lamp = (wc >= 36) & (wc <= 42)
+        views.append(_plane_view(4, np.where(lamp, 10 + t, 30 + t)[None].repeat(30, 0), {10 + t: 6, 30 + t: 1}, t))
+    stl = SpatialTemporalLifting(STLConfig(persistent=True, min_pixels=5, claim_same_kind=same_kind), CATS)
+    stl(views[:2])
+    lamp_ids = [int(stl([v]).labels[0].ids[15, 36]) for v in views[2:]]  # image column 36: world 40
+    assert (len(set(lamp_ids)) == 1) == same_kind
 
 
 @pytest.mark.parametrize("split", [True, False])

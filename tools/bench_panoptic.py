@@ -10,8 +10,9 @@ the defaults:
     paper        --budget paper --config configs/paper.toml (PanoSLAM as written)
     window       STL over each window's T frames only (the paper's), no memory over the sequence
     stuff_class  a stuff segment joins its class's one track, not the track of its voxels
-    split        a thing track that several segments of a frame join, more often than one, splits
-    replay       lifting also trains on a keyframe from outside the window (STL's memory of it)
+    no_anchor    every view's regions matched afresh (no STL track bound to a region)
+    no_split     a thing track that one view merged stays merged
+    no_replay    lifting trains on the window only (no keyframes from STL's memory of elsewhere)
     soft         targets weighted by the voxel vote share (Eq. 12's mean)
     conf08       inference keeps regions above confidence 0.8 (MaskFormer's) instead of 0.5
     nostl        the raw per-frame pseudo-labels, no STL
@@ -50,8 +51,9 @@ VARIANTS: dict[str, dict] = {
     "paper": {},  # --budget paper + configs/paper.toml, see _config
     "window": {"stl": {"persistent": False}},
     "stuff_class": {"stl": {"stuff_by_class": True}},
-    "split": {"stl": {"split_merged": True}},
-    "replay": {"panoptic": {"replay_views": 1}},
+    "no_anchor": {"panoptic": {"anchor_tracks": False}},
+    "no_split": {"stl": {"split_merged": False}},
+    "no_replay": {"panoptic": {"replay_views": 0}},
     "soft": {"stl": {"soft": True}},
     "conf08": {"panoptic": {"confidence_threshold": 0.8}},
     "nostl": {"stl": {"enabled": False}},

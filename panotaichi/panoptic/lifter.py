@@ -9,6 +9,12 @@ them (taken in turn; 0: all T, Eq. 13's mean) and applies the matched CE + dice 
 of Eq. 13 at `sample_pixels` of each view's labelled pixels (0: all) (the colour and depth terms
 are the mapping stage's). The first `warmup_frames` frames get `warmup_iterations` each.
 
+With STL's persistent tracks (`panoptic.anchor_tracks`), a track matched in `anchor_after`
+frames is bound to the region it was matched to: from then on that region is its region in every
+view, and the Hungarian matching assigns only the free regions. Re-matched per view, a region
+that a new object took carried its class along with it, and the rooms behind the camera were
+rendered as whatever their regions were matched to last (docs/PANOPTIC.md).
+
 `render_panoptic(pose)` renders the semantic layer, runs the head and MaskFormer's panoptic
 post-processing; thing ids are region indices + 1, stable across views.
 """
@@ -27,7 +33,7 @@ from panotaichi.kernels.config import TILE
 from panotaichi.map.gaussians import GaussianMap
 from panotaichi.panoptic.head import PanopticHead
 from panotaichi.panoptic.inference import panoptic_inference
-from panotaichi.panoptic.matching import LossWeights, MatchedLoss, matched_loss
+from panotaichi.panoptic.matching import Anchors, LossWeights, MatchedLoss, matched_loss
 from panotaichi.slam.pose import world_to_camera
 from panotaichi.map.render import render_snapshot
 from panotaichi.stl import SpatialTemporalLifting
@@ -54,6 +60,8 @@ class _Target(NamedTuple):
     tile: torch.Tensor  # (L,) flat index of each pixel's render tile
     occupied: torch.Tensor  # (M,) the tiles holding labelled pixels
     weight: torch.Tensor | None  # (L,) soft target value of each pixel's segment (None: 1)
+    tracks: np.ndarray  # (G,) segment id of each target (an STL track + 1 with persistent STL)
+    frame: int  # index of the frame the labels are of
 
 
 class PanopticLifter:
@@ -77,11 +85,16 @@ class PanopticLifter:
         self.gen = torch.Generator().manual_seed(pc.seed)
         self._leaves: tuple | None = None  # the map's semantic leaves the optimiser below steps
         self._opt: torch.optim.Adam | None = None
+        self.anchoring = pc.anchor_tracks and cfg.stl.enabled and cfg.stl.persistent  # track ids stable
+        self.anchors: dict[int, int] = {}  # track (segment id) -> its region
+        self.sightings: dict[int, set[int]] = {}  # unbound track -> frames it was matched in
 
     # -- training -------------------------------------------------------------------------------
-    def _target(self, labels: PanopticLabels, pose: np.ndarray, confidence: np.ndarray | None = None) -> _Target | None:
-        """The training target of one view; `confidence` (H,W) the STL vote share of each pixel's
-        label, used as its soft target value with `stl.soft`."""
+    def _target(
+        self, frame: int, labels: PanopticLabels, pose: np.ndarray, confidence: np.ndarray | None = None
+    ) -> _Target | None:
+        """The training target of one view of frame index `frame`; `confidence` (H,W) the STL vote
+        share of each pixel's label, used as its soft target value with `stl.soft`."""
         flat = labels.ids.reshape(-1).astype(np.int64)
         order, classes = [], []
         for sid, seg in sorted(labels.segments.items()):
@@ -113,6 +126,8 @@ class PanopticLifter:
             torch.from_numpy(tile).to(dev),
             torch.from_numpy(np.unique(tile)).to(dev),
             None if confidence is None else torch.from_numpy(confidence.reshape(-1)[pixels].astype(np.float32)).to(dev),
+            order_a[kept],
+            int(frame),
         )
 
     def _semantic_optimizer(self) -> torch.optim.Adam:
@@ -167,8 +182,29 @@ class PanopticLifter:
         if frame.pseudo_labels is None:
             return None
         if self.stl is not None and self.cfg.stl.persistent:
-            return self._target(self.stl.recall(frame, pose), pose)
-        return self._target(frame.pseudo_labels, pose)
+            return self._target(frame.index, self.stl.recall(frame, pose), pose)
+        return self._target(frame.index, frame.pseudo_labels, pose)
+
+    def _anchors(self, tgt: _Target) -> Anchors | None:
+        """The bound regions of the view's targets, and the bound regions it does not show."""
+        if not self.anchoring:
+            return None
+        pairs = [(self.anchors[int(t)], g) for g, t in enumerate(tgt.tracks) if int(t) in self.anchors]
+        regions = np.array([r for r, _ in pairs], dtype=np.int64)
+        absent = np.setdiff1d(np.fromiter(self.anchors.values(), np.int64, len(self.anchors)), regions)
+        return Anchors(regions, np.array([g for _, g in pairs], dtype=np.int64), absent)
+
+    def _bind(self, tgt: _Target, loss: MatchedLoss) -> None:
+        """Count the frames each unbound track was matched in; bind it once they reach anchor_after."""
+        for region, g in zip(loss.regions.tolist(), loss.targets.tolist()):
+            track = int(tgt.tracks[g])
+            if track in self.anchors:
+                continue
+            frames = self.sightings.setdefault(track, set())
+            frames.add(tgt.frame)
+            if len(frames) >= self.cfg.panoptic.anchor_after:
+                self.anchors[track] = region
+                del self.sightings[track]
 
     def _view_loss(self, tgt: _Target) -> MatchedLoss:
         """The matched losses of one view at the pixels `_sample` draws; caller holds the lock."""
@@ -180,7 +216,10 @@ class PanopticLifter:
         masks = torch.zeros(len(pixels), len(tgt.classes), device=self.device)
         value = 1.0 if tgt.weight is None or not self.cfg.stl.soft else tgt.weight[pick]
         masks[torch.arange(len(pixels), device=self.device), segment] = value
-        return matched_loss(mask_logits, class_logits, masks, tgt.classes, self.weights)
+        loss = matched_loss(mask_logits, class_logits, masks, tgt.classes, self.weights, self._anchors(tgt))
+        if self.anchoring:
+            self._bind(tgt, loss)
+        return loss
 
     def _step(self, targets: list[_Target]) -> tuple[torch.Tensor, ...] | None:
         """One optimiser step on the mean loss of `targets`' views (Eq. 13's 1/T sum); returns
@@ -216,7 +255,9 @@ class PanopticLifter:
         else:
             labels, confidence = [f.pseudo_labels for f, _ in views], [None] * len(views)
         targets = [
-            t for t in (self._target(lab, p, c) for lab, (_, p), c in zip(labels, views, confidence)) if t is not None
+            t
+            for t in (self._target(f.index, lab, p, c) for lab, (f, p), c in zip(labels, views, confidence))
+            if t is not None
         ]
         targets += [t for t in (self._recalled(f, p) for f, p in replay or ()) if t is not None]
         warm = len(self.seen) < pc.warmup_frames
@@ -278,6 +319,8 @@ class PanopticLifter:
             "seen": sorted(self.seen),
             "gen": self.gen.get_state(),
             "stl": self.stl.state_dict() if self.stl is not None else None,
+            "anchors": dict(self.anchors),
+            "sightings": {t: sorted(f) for t, f in self.sightings.items()},
         }
 
     def load_state_dict(self, d: dict) -> None:
@@ -287,4 +330,6 @@ class PanopticLifter:
         self.gen.set_state(d["gen"])
         if self.stl is not None and d.get("stl") is not None:
             self.stl.load_state_dict(d["stl"])
+        self.anchors = {int(t): int(r) for t, r in d.get("anchors", {}).items()}
+        self.sightings = {int(t): set(int(i) for i in f) for t, f in d.get("sightings", {}).items()}
         self._leaves = self._opt = None

@@ -12,10 +12,14 @@ first, through a voxel label memory:
 1. Every voxel remembers a track: the winner of the last vote there, or the first track that
    reached it.
 2. For each segment of frame t (largest first), count how many of its pixels fall in voxels that
-   already carry a track, per track. If at least `min_overlap` of those pixels (and at least
-   `min_pixels`) point at one track of the same kind (thing/stuff), the segment joins that
-   track; otherwise it opens a new track. Several segments of one frame may join one track: a
-   2D model that splits an object in one view is merged by the views that do not.
+   already carry a track, per track, counting only tracks of its kind (thing / stuff;
+   `claim_same_kind`) and, for a stuff segment, of its class (`stuff_class_match`). If at least
+   `min_overlap` of those pixels (and at least `min_pixels`) point at one track, the segment
+   joins that track; otherwise it opens a new track. Several segments of one frame may join one
+   track: a 2D model that splits an object in one view is merged by the views that do not.
+   Counted over every track, a lamp on a wall that the first views called wall found the wall's
+   track in most of its voxels and opened a new track in every view; a rug that the first view
+   called floor was the floor's for good (docs/PANOPTIC.md).
 3. Voxels the frame reaches first take its tracks.
 
 A view that merges two things into one segment opens one track for both, and with the memory
@@ -23,11 +27,9 @@ every later view's segments of either thing join it. With `split_merged` a thing
 several segments of one frame join, in more of its frames than it was one segment, splits: the
 smaller segments take new tracks, and their voxels' memory and earlier votes go with them.
 
-With `stuff_by_class` a stuff segment joins its class's one track instead (a stuff class is one
-segment per scene): by voxels it joins whatever track saw those voxels first, so a rug the first
-view called floor stays floor. It is off by default: a view that gives a whole stuff segment the
-wrong class then votes for the wrong track everywhere, and the map came out worse with it
-(docs/PANOPTIC.md).
+With `stuff_by_class` a stuff segment joins its class's one track whatever its voxels say. It
+is off by default: a view that gives a whole stuff segment the wrong class then votes for the
+wrong track everywhere, and the map came out worse with it (docs/PANOPTIC.md).
 
 Then every voxel votes and each pixel takes its voxel's winner; void pixels with depth take it
 too, so labels seen in one view fill holes of another. A view casts one vote per track it shows
@@ -39,6 +41,8 @@ votes | pixels | track picks each voxel's winner; the winner's share of the vote
 pixel's confidence, its target value with `soft` (Eq. 12's mean, kept at its largest entry). A
 track's class is the pixel-weighted majority of its segments' classes, so class flicker between
 views is voted away as well.
+In the output a thing track is a segment; the stuff tracks of one class are one segment (a stuff
+class is one segment per image), whose id is that of the first track the class was given to.
 
 Without `persistent` (the paper's STL) each call starts afresh: tracks, votes and memory cover
 the T frames only. With it the voxel table, the votes, the memory and the tracks' classes live
@@ -103,21 +107,28 @@ class SpatialTemporalLifting:
         self.voted: set[int] = set()  # frames whose votes (voxels and classes) are in
         self.stuff_tracks: dict[int, int] = {}  # stuff category id -> its track
         self.split_evidence: dict[int, list[int]] = {}  # thing track -> [frames as one segment, as several]
+        self.stuff_ids: dict[int, int] = {}  # stuff category -> the track whose id its segments take
 
     def _new_track(self, isthing: bool) -> int:
         self.track_thing.append(bool(isthing))
         self.class_votes.append({})
         return len(self.track_thing) - 1
 
-    def _claim(self, overlap: np.ndarray, isthing: bool) -> int:
+    def _claim(self, overlap: np.ndarray, isthing: bool, category: int) -> int:
         """The track a segment joins, given its pixels' overlap (n_tracks,) with the remembered
         tracks: the most overlapped one if it holds enough of them, else a new track."""
+        cfg = self.cfg
+        if cfg.claim_same_kind:
+            overlap = overlap * (np.asarray(self.track_thing[: len(overlap)], dtype=bool) == isthing)
+            if not isthing and cfg.stuff_class_match:
+                classes = np.array([self.track_class(t) if self.class_votes[t] else -1 for t in range(len(overlap))])
+                overlap = overlap * (classes == category)
         n_known = overlap.sum()
         best = int(overlap.argmax()) if n_known else -1
         if (
             best >= 0
-            and overlap[best] >= self.cfg.min_pixels
-            and overlap[best] >= self.cfg.min_overlap * n_known
+            and overlap[best] >= cfg.min_pixels
+            and overlap[best] >= cfg.min_overlap * n_known
             and self.track_thing[best] == isthing
         ):
             return best
@@ -209,7 +220,7 @@ class SpatialTemporalLifting:
             if sizes[j] == 0:
                 continue
             if things[j] or not self.cfg.stuff_by_class:
-                seg_track[j] = self._claim(overlap[j], bool(things[j]))
+                seg_track[j] = self._claim(overlap[j], bool(things[j]), int(cats[j]))
             else:
                 seg_track[j] = self._stuff_track(int(cats[j]))
             if vote or not self.class_votes[seg_track[j]]:
@@ -256,6 +267,7 @@ class SpatialTemporalLifting:
             "class_votes": [dict(c) for c in self.class_votes],
             "voted": sorted(self.voted),
             "split_evidence": {k: list(v) for k, v in self.split_evidence.items()},
+            "stuff_ids": dict(self.stuff_ids),
         }
 
     def load_state_dict(self, d: dict) -> None:
@@ -268,12 +280,28 @@ class SpatialTemporalLifting:
         self.class_votes = [dict(c) for c in d["class_votes"]]
         self.voted = set(int(i) for i in d["voted"])
         self.split_evidence = {int(k): list(v) for k, v in d.get("split_evidence", {}).items()}
+        self.stuff_ids = {int(c): int(t) for c, t in d.get("stuff_ids", {}).items()}
 
     def track_class(self, track: int) -> int:
         votes = self.class_votes[track]
         return max(votes, key=lambda c: (votes[c], -c))
 
     def _to_labels(self, refined: np.ndarray) -> PanopticLabels:
+        """Labels from a frame's tracks (-1 = void): a thing track is its own segment, the stuff
+        tracks of one class are one segment (a stuff class is one segment per image), whose id is
+        the first track that class was given to, so it holds across frames too."""
         present = np.unique(refined[refined >= 0])
-        segments = {int(t) + 1: Segment(int(t) + 1, self.track_class(int(t))) for t in present}
+        ids = np.arange(len(self.track_thing))
+        for t in present:
+            t = int(t)
+            if not self.track_thing[t]:
+                ids[t] = self.stuff_ids.setdefault(self.track_class(t), t)
+        refined = np.where(refined >= 0, ids[np.maximum(refined, 0)], -1)
+        segments = {int(i) + 1: Segment(int(i) + 1, self._id_class(int(i))) for i in np.unique(ids[present])}
         return PanopticLabels((refined + 1).astype(np.int32), segments, self.categories)
+
+    def _id_class(self, i: int) -> int:
+        """Class of segment id - 1 = i: a thing track's, or the stuff class whose id it is."""
+        if self.track_thing[i]:
+            return self.track_class(i)
+        return next(c for c, t in self.stuff_ids.items() if t == i)
