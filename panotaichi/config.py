@@ -144,7 +144,7 @@ class STLConfig:
     split_merged: bool = True  # a thing track several segments of a frame join, more often than one, splits
     soft: bool = False  # targets weighted by the voxel's vote share (Eq. 12's mean) instead of 0/1
     claim_same_kind: bool = True  # a segment's overlap counts only tracks of its kind (thing / stuff)
-    stuff_class_match: bool = True  # and a stuff segment's only tracks of its class
+    stuff_class_match: bool = True  # with claim_same_kind: a stuff segment's only tracks of its class
 
 
 @dataclass(frozen=True)

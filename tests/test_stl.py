@@ -249,6 +249,13 @@ def test_stuff_segment_keeps_its_class_track_where_another_stuff_class_was_seen_
     else:
         assert (sem[:, 2:18] == 2).all() and (sem[:, 22:] == 1).all()  # 3 rug views outvote 1 wall view
     assert all(len(lab.segments) == len({s.category_id for s in lab.segments.values()}) for lab in res.labels)
+    again = SpatialTemporalLifting(cfg, CATS)
+    again.load_state_dict(stl.state_dict())  # a resumed run keeps each stuff class's track
+    assert again.stuff_ids == stl.stuff_ids and len(again.stuff_ids) == (1 if rule == "voxels" else 2)
+    later = (views[-1][0].with_(index=9), views[-1][1])  # one more rug view, not seen before
+    for lifting in (stl, again):
+        lifting([later])
+    assert len(again.track_thing) == len(stl.track_thing)  # no new track for a known class
 
 
 def test_stuff_tracks_of_one_class_are_one_segment_with_one_id_in_every_frame():

@@ -105,9 +105,9 @@ class SpatialTemporalLifting:
         self.track_thing: list[bool] = []
         self.class_votes: list[dict[int, int]] = []  # per track: category id -> pixels
         self.voted: set[int] = set()  # frames whose votes (voxels and classes) are in
-        self.stuff_tracks: dict[int, int] = {}  # stuff category id -> its track
         self.split_evidence: dict[int, list[int]] = {}  # thing track -> [frames as one segment, as several]
-        self.stuff_ids: dict[int, int] = {}  # stuff category -> the track whose id its segments take
+        # stuff category -> the track whose id its segments take (with stuff_by_class, its one track)
+        self.stuff_ids: dict[int, int] = {}
 
     def _new_track(self, isthing: bool) -> int:
         self.track_thing.append(bool(isthing))
@@ -136,9 +136,9 @@ class SpatialTemporalLifting:
 
     def _stuff_track(self, category: int) -> int:
         """The one track of a stuff class: a stuff class is one segment per scene."""
-        if category not in self.stuff_tracks:
-            self.stuff_tracks[category] = self._new_track(False)
-        return self.stuff_tracks[category]
+        if category not in self.stuff_ids:
+            self.stuff_ids[category] = self._new_track(False)
+        return self.stuff_ids[category]
 
     def __call__(self, frames: list[tuple[Frame, np.ndarray]]) -> LiftResult:
         """frames: [(Frame with depth and pseudo_labels, c2w (4,4)), ...], oldest first."""
