@@ -164,3 +164,24 @@ def test_a_track_seen_in_enough_frames_keeps_its_region(tiny_scene):
     assert again.anchors == bound and again.sightings == lifter.sightings
     paper = apply_overrides(cfg, {"stl": {"persistent": False}})
     assert not PanopticLifter(paper, scene.intrinsics, scene.categories, core.gmap).anchoring
+
+
+def test_binding_leaves_regions_free_for_new_tracks(tiny_scene):
+    cfg = apply_overrides(
+        Config(),
+        {
+            "tracking": {"use_gt_poses": True},
+            "mapping": {"iterations": 2},
+            "panoptic": {"warmup_iterations": 3, "iterations": 3, "num_regions": 4, "anchor_after": 1},
+        },
+    )
+    with open_scene(tiny_scene) as scene:
+        core = SlamCore(cfg, scene.intrinsics)
+        lifter = PanopticLifter(cfg, scene.intrinsics, scene.categories, core.gmap)
+        for f in scene:
+            res = core.map(f, core.track(f).pose)
+            lifter.lift(res.window, res.replay)
+    segments = len(set(lifter.stl.stuff_ids.values())) + sum(lifter.stl.track_thing)
+    assert segments > 4  # more tracks than regions came ...
+    assert len(lifter.anchors) == 3  # ... and of the 4 regions one is kept free for them
+

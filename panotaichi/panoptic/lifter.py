@@ -195,10 +195,12 @@ class PanopticLifter:
         return Anchors(regions, np.array([g for _, g in pairs], dtype=np.int64), absent)
 
     def _bind(self, tgt: _Target, loss: MatchedLoss) -> None:
-        """Count the frames each unbound track was matched in; bind it once they reach anchor_after."""
+        """Count the frames each unbound track was matched in; bind it once they reach anchor_after,
+        while an eighth of the regions stays free for the tracks still to come to be matched to."""
+        free_kept = max(1, self.head.num_regions // 8)
         for region, g in zip(loss.regions.tolist(), loss.targets.tolist()):
             track = int(tgt.tracks[g])
-            if track in self.anchors:
+            if track in self.anchors or len(self.anchors) >= self.head.num_regions - free_kept:
                 continue
             frames = self.sightings.setdefault(track, set())
             frames.add(tgt.frame)
