@@ -184,4 +184,3 @@ def test_binding_leaves_regions_free_for_new_tracks(tiny_scene):
     segments = len(set(lifter.stl.stuff_ids.values())) + sum(lifter.stl.track_thing)
     assert segments > 4  # more tracks than regions came ...
     assert len(lifter.anchors) == 3  # ... and of the 4 regions one is kept free for them
-
