@@ -346,3 +346,34 @@ def test_masked_l1_against_a_plain_loop():
         float((pred[..., 0] - target[..., 0]).abs()[mask].mean())
     )
     assert float(masked_l1(pred, target, torch.zeros_like(mask))) == 0.0
+
+
+def test_training_ssim_against_its_definition_and_the_kept_target():
+    """The mapping SSIM (zero padding, every pixel's window) equals explicit Gaussian-weighted
+    statistics of each 11x11 window; with the target's moments kept (View.ssim_target) the value
+    and the gradient are the same to the bit."""
+    from panotaichi.slam.losses import ssim, ssim_target
+
+    g = torch.Generator().manual_seed(6)
+    b = torch.rand(13, 15, 3, generator=g)
+    a = (b + 0.2 * torch.rand(13, 15, 3, generator=g)).clamp(0, 1).requires_grad_(True)
+    w1 = np.exp(-((np.arange(11) - 5) ** 2) / (2 * 1.5**2))
+    w = np.outer(w1, w1) / np.outer(w1, w1).sum()
+    x, y = (np.pad(t.detach().double().numpy(), ((5, 5), (5, 5), (0, 0))) for t in (a, b))
+    vals = []
+    for i in range(13):
+        for j in range(15):
+            for c in range(3):
+                p, q = x[i : i + 11, j : j + 11, c], y[i : i + 11, j : j + 11, c]
+                mp, mq = (w * p).sum(), (w * q).sum()
+                vp, vq, cov = (w * p * p).sum() - mp**2, (w * q * q).sum() - mq**2, (w * p * q).sum() - mp * mq
+                vals.append((2 * mp * mq + 1e-4) * (2 * cov + 9e-4) / ((mp**2 + mq**2 + 1e-4) * (vp + vq + 9e-4)))
+    plain = ssim(a, b)
+    assert float(plain) == pytest.approx(np.mean(vals), abs=1e-5)
+    (grad_plain,) = torch.autograd.grad(plain, a)
+    view = View(None, b, torch.ones(13, 15), np.eye(4))
+    kept = ssim(a, b, target=view.ssim_target())
+    assert view.ssim_target() is view.ssim_target()  # computed once
+    (grad_kept,) = torch.autograd.grad(kept, a)
+    assert float(kept) == float(plain) and torch.equal(grad_kept, grad_plain)
+    assert torch.equal(view.ssim_target(), ssim_target(b))

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from panotaichi.slam.densify import backproject
+from panotaichi.slam.losses import ssim_target
 from panotaichi.slam.pose import world_to_camera
 from panotaichi.types import Category, Frame, Intrinsics, PanopticLabels, Segment
 
@@ -21,6 +22,13 @@ class View:
     color: torch.Tensor
     depth: torch.Tensor
     c2w: np.ndarray
+    _ssim: torch.Tensor | None = dataclasses.field(default=None, repr=False, compare=False)
+
+    def ssim_target(self) -> torch.Tensor:
+        """The colour's local moments for losses.ssim, computed once: a keyframe serves many steps."""
+        if self._ssim is None:
+            self._ssim = ssim_target(self.color)
+        return self._ssim
 
 
 def view_of(frame: Frame, c2w: np.ndarray, device) -> View:

@@ -29,22 +29,36 @@ def _window_1d(size: int, sigma: float, channels: int, device: str) -> torch.Ten
     return (g / g.sum()).expand(channels, 1, 1, size).contiguous().to(device)
 
 
-def ssim(a: torch.Tensor, b: torch.Tensor, size: int = 11, sigma: float = 1.5) -> torch.Tensor:
+def _blur(planes: torch.Tensor, size: int, sigma: float) -> torch.Tensor:
+    """planes (K,H,W) blurred by the normalised Gaussian window (zero padding), a row then a
+    column filter (2 x size taps instead of size^2)."""
+    k = planes.shape[0]
+    w = _window_1d(size, sigma, k, str(planes.device))
+    pad = size // 2
+    return F.conv2d(
+        F.conv2d(planes[None], w, padding=(0, pad), groups=k), w.transpose(2, 3), padding=(pad, 0), groups=k
+    )[0]
+
+
+def ssim_target(b: torch.Tensor, size: int = 11, sigma: float = 1.5) -> torch.Tensor:
+    """The target's local moments for `ssim`: b (H,W,C) -> (2C,H,W), its blurred values and squares.
+    A target that several steps compare against (a mapping keyframe) needs them once."""
+    y = b.permute(2, 0, 1)
+    return _blur(torch.cat([y, y * y]), size, sigma)
+
+
+def ssim(
+    a: torch.Tensor, b: torch.Tensor, size: int = 11, sigma: float = 1.5, target: torch.Tensor | None = None
+) -> torch.Tensor:
     """Mean SSIM of two images a, b (H,W,C) in [0,1] (zero padding at the borders, as 3DGS).
 
-    The Gaussian window is separable, so the five local moments are blurred in one grouped pass
-    of a row then a column filter (2 x 11 taps instead of 121).
+    target: `ssim_target(b)` when the caller keeps it, else computed here; the rendering a is
+    blurred for its own moments only (a, a^2, a*b: 3C planes instead of 5C, forward and backward).
     """
     c = a.shape[-1]
-    x = a.permute(2, 0, 1)
-    y = b.permute(2, 0, 1)
-    stack = torch.cat([x, y, x * x, y * y, x * y])[None]  # (1,5C,H,W)
-    w = _window_1d(size, sigma, 5 * c, str(a.device))
-    pad = size // 2
-    blurred = F.conv2d(
-        F.conv2d(stack, w, padding=(0, pad), groups=5 * c), w.transpose(2, 3), padding=(pad, 0), groups=5 * c
-    )[0]
-    mx, my, xx, yy, xy = blurred.split(c)
+    x, y = a.permute(2, 0, 1), b.permute(2, 0, 1)
+    mx, xx, xy = _blur(torch.cat([x, x * x, x * y]), size, sigma).split(c)
+    my, yy = (ssim_target(b, size, sigma) if target is None else target).split(c)
     sxx, syy, sxy = xx - mx * mx, yy - my * my, xy - mx * my
     c1, c2 = 0.01**2, 0.03**2
     s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))

@@ -17,7 +17,8 @@ def mapping_loss(out, view: View, cfg: MappingConfig) -> torch.Tensor:
     """SplaTAM's mapping loss: depth_weight * L1 depth (pixels with depth) + color_weight *
     ((1 - ssim_weight) * L1 colour + ssim_weight * (1 - SSIM)) over the whole image."""
     l1 = (out.color - view.color).abs().mean()
-    photometric = (1.0 - cfg.ssim_weight) * l1 + cfg.ssim_weight * (1.0 - ssim(out.color, view.color))
+    structure = ssim(out.color, view.color, target=view.ssim_target())
+    photometric = (1.0 - cfg.ssim_weight) * l1 + cfg.ssim_weight * (1.0 - structure)
     return cfg.depth_weight * masked_l1(out.depth, view.depth, view.depth > 0) + cfg.color_weight * photometric
 
 
