@@ -167,5 +167,8 @@ def test_bad_inputs():
     t = [x.double() for x in tensors]
     t[0][:2, 2] = 1e308  # finite values whose sum overflows: not refused
     render(*t, K.double(), 8, 8)
+    t = [x.clone() for x in tensors]
+    t[0][:2, 2] = 3e38  # the same in float32, which the sums are in
+    render(*t, K, 8, 8)
     with pytest.raises(TypeError, match="float32 or float64"):
         render(tensors[0].half(), *tensors[1:], K, 8, 8)

@@ -35,14 +35,15 @@ def _check(means_cam, per_gaussian: dict, K, width, height, tile) -> None:
     # kernels' integer casts (fast math drops NaN checks), so it is refused here. One sum per
     # tensor and one sync: a finite total proves every value finite, and only a non-finite one
     # (an inf or NaN, or an overflow) pays for the exact per-tensor test that names the culprit.
-    # isfinite().all() on each was 0.3 ms per render call, 3% of a SLAM frame.
+    # So the sums stay in the tensors' own dtype: in float64 they took 4.8 ms at 200k Gaussians
+    # (float32: 0.3 ms); isfinite().all() on each was 0.3 ms per render call at 77k.
     geometry = {
         name: per_gaussian[name][0]
         for name in ("radius", "opacity", "sem_radius", "sem_opacity")
         if per_gaussian[name][2]
     }
     geometry["means_cam"] = means_cam
-    total = sum(t.detach().sum(dtype=torch.float64) for t in geometry.values())
+    total = sum(t.detach().sum() for t in geometry.values())
     if not bool(torch.isfinite(total)):
         for name, t in geometry.items():
             if not bool(torch.isfinite(t).all()):
