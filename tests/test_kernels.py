@@ -14,6 +14,7 @@ from tests.helpers.kernel_scenes import (
     PATHS,
     assert_forward_matches,
     assert_stopping_fires,
+    half_wall_scene,
     make_scene,
     near_plane_scene,
     one_pixel_scene,
@@ -99,6 +100,20 @@ def test_opaque_wall(pixel_threads):
         26,
     )
     assert bool((state[..., 6] < NOT_STOPPED).all())  # every pixel of both layers stopped
+
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
+def test_rows_that_stop_in_an_open_tile(pixel_threads):
+    """Whole rows of the first tile row stop behind an opaque strip while the rows below stay
+    open: the CPU kernels skip the stopped rows and must still match the twin."""
+    tensors, K = half_wall_scene(torch.float32)
+    assert_forward_matches(tensors, K, 36, 26, pixel_threads)
+    means, rgb, radius, opacity, sem, sem_radius, sem_opacity = tensors
+    k4 = [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]
+    stacked = (torch.stack([radius, sem_radius]), torch.stack([opacity, sem_opacity]), torch.stack([rgb, sem]))
+    state, _ = backend.launch(forward_job, KernelConfig(gpu=pixel_threads), means, *stacked, k4, 36, 26)
+    stopped = state[0, ..., 6] < NOT_STOPPED
+    assert bool(stopped[1:6].all()) and not bool(stopped[8:16].any())
 
 
 @pytest.mark.parametrize("pixel_threads", PATHS)

@@ -12,6 +12,7 @@ from tests.helpers.kernel_scenes import (
     assert_forward_matches,
     assert_stopping_fires,
     grads,
+    half_wall_scene,
     make_scene,
     opaque_wall_scene,
 )
@@ -52,6 +53,12 @@ def test_grads_match_twin_early_termination(pixel_threads, monkeypatch):
 @pytest.mark.parametrize("pixel_threads", PATHS)
 def test_grads_match_twin_opaque_wall(pixel_threads):
     tensors, K = opaque_wall_scene(torch.float64)
+    assert_grads_match(tensors, K, 36, 26, pixel_threads)
+
+
+@pytest.mark.parametrize("pixel_threads", PATHS)
+def test_grads_match_twin_rows_that_stop(pixel_threads):
+    tensors, K = half_wall_scene(torch.float64)
     assert_grads_match(tensors, K, 36, 26, pixel_threads)
 
 

@@ -39,30 +39,33 @@ def forward_kernel(cfg: KernelConfig):
         return ti.Vector([0.0, gd[G_C0], gd[G_C1], gd[G_C2], 1.0, gd[G_Z], 0.0], dt=real)
 
     @ti.func
-    def splat_band(gd, kl, lay, x0, x1, y0, y1, width, height, n_open, state: ti.template()):
+    def splat_band(gd, kl, lay, x0, x1, y0, y1, width, height, n_open, row_open: ti.template(), state: ti.template()):
         """CPU path: Gaussian gd (tile-local index kl) over the band's pixels in its box, each
-        pixel that has not stopped before it. Returns n_open, the band's pixels still open, less
-        those that stop at it."""
+        pixel that has not stopped before it; a row whose pixels have all stopped is skipped.
+        Returns n_open, the band's pixels still open, less those that stop at it; row_open
+        (tile,) holds the same count per row of the band."""
         u, v, o = gd[G_U], gd[G_V], gd[G_OPACITY]
         add = contrib(gd)
         inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey, qy, m = box(x0, x1, y0, y1, u, v, gd[G_CULL], gd[G_R2D])
         for py in range(ry0, ry1 + 1):
-            ex, qx = ex0, qx0
-            row = pixel_row(lay, py, width, height)
-            for px in range(rx0, rx1 + 1):
-                e, ex, qx = step(recur, ex, qx, ey, m, px - u, py - v, inv)
-                a = ti.min(ALPHA_MAX, o * e)
-                if a >= ALPHA_MIN:
-                    st = state[row + px]
-                    if kl < st[F_LAST]:
-                        tn = st[F_T] * (1.0 - a)
-                        if tn < T_MIN:
-                            st[F_LAST] = kl
-                            n_open -= 1
-                        else:
-                            st += (a * st[F_T]) * add
-                            st[F_T] = tn
-                        state[row + px] = st
+            if row_open[py - y0] > 0:
+                ex, qx = ex0, qx0
+                row = pixel_row(lay, py, width, height)
+                for px in range(rx0, rx1 + 1):
+                    e, ex, qx = step(recur, ex, qx, ey, m, px - u, py - v, inv)
+                    a = ti.min(ALPHA_MAX, o * e)
+                    if a >= ALPHA_MIN:
+                        st = state[row + px]
+                        if kl < st[F_LAST]:
+                            tn = st[F_T] * (1.0 - a)
+                            if tn < T_MIN:
+                                st[F_LAST] = kl
+                                n_open -= 1
+                                row_open[py - y0] -= 1
+                            else:
+                                st += (a * st[F_T]) * add
+                                st[F_T] = tn
+                            state[row + px] = st
             ey, qy = ey * qy, qy * m
         return n_open
 
@@ -113,12 +116,15 @@ def forward_kernel(cfg: KernelConfig):
                         state[pixel_row(lay, py, width, height) + px] = fresh_state()
                     # The band is finished once all its pixels have stopped (opaque maps).
                     n_open = (x1 - x0) * (y1 - y0)
+                    row_open = ti.Vector([0] * cfg.tile, dt=ti.i32)
+                    for r in range(y1 - y0):
+                        row_open[r] = x1 - x0
                     k = start
                     while k < end and n_open > 0:
                         kl = ti.cast(k - start, real)
                         gd = gdata[lay, k]
                         if touches_rows(gd, y0, y1):
-                            n_open = splat_band(gd, kl, lay, x0, x1, y0, y1, width, height, n_open, state)
+                            n_open = splat_band(gd, kl, lay, x0, x1, y0, y1, width, height, n_open, row_open, state)
                         k += 1
         else:
             ti.loop_config(block_dim=block)

@@ -106,3 +106,16 @@ def opaque_wall_scene(dtype=torch.float32):
     back, K = make_scene(200, seed=20, z=(2.0, 3.0), dtype=dtype)
     wall, _ = make_scene(120, seed=21, z=(0.5, 0.6), radius=(0.2, 0.3), opacity=(0.95, 0.99), spread=0.7, dtype=dtype)
     return [torch.cat([a, b]) for a, b in zip(back, wall)], K
+
+
+def half_wall_scene(dtype=torch.float64):
+    """Opaque Gaussians over the top rows only, in front of random ones: rows of a tile stop
+    while the rest of it stays open, which the CPU kernels skip row by row."""
+    back, K = make_scene(200, seed=22, z=(2.0, 3.0), dtype=dtype)
+    wall, _ = make_scene(
+        160, seed=23, z=(0.5, 0.55), radius=(0.04, 0.06), opacity=(0.97, 0.99), spread=1.2, dtype=dtype
+    )
+    wall[0][:, 1] = wall[0][:, 2] * (
+        -0.45 + 0.2 * torch.rand(160, generator=torch.Generator().manual_seed(24), dtype=dtype)
+    )
+    return [torch.cat([a, b]) for a, b in zip(back, wall)], K
