@@ -10,6 +10,11 @@ median of --runs runs (after one warm-up that compiles), Gaussians, contributing
     .venv/bin/python tools/profile.py --arch cuda --json   # a GPU, machine-readable
     .venv/bin/python tools/profile.py --cases ff320 --layers color --grads means  # tracking
     .venv/bin/python tools/profile.py --cases ff320 --stl 320x240         # plus the STL kernel
+    .venv/bin/python tools/profile.py --run RUN --cases "" --stl ""       # a real map (case `run`)
+
+--run RUN adds the case `run`: the map of a `panotaichi stream` run folder's checkpoint, as
+mapping renders it at the run's last tracked pose (RUN/scene.json gives the camera): opaque,
+grown over the whole sequence, with its Gaussians out of view.
 """
 
 import argparse
@@ -69,7 +74,8 @@ def scene(width: int, height: int, frames: int, device: str):
 
 
 def contributing_pairs(means, radius, opacity, K, width, height) -> int:
-    """Pixels with alpha >= 1/255 summed over Gaussians (colour layer), counted on a window."""
+    """Pixels with alpha >= 1/255 summed over Gaussians (colour layer): the small ones counted on a
+    shared window around their centres, the few large ones (a grown map has some) one by one."""
     z = means[:, 2]
     ok = z > 0.01
     f = 0.5 * (K[0, 0] + K[1, 1])
@@ -77,14 +83,27 @@ def contributing_pairs(means, radius, opacity, K, width, height) -> int:
     v = K[1, 1] * means[ok, 1] / z[ok] + K[1, 2]
     r = f * radius[ok] / z[ok]
     o = opacity[ok]
-    reach = int(math.ceil(float((r * torch.sqrt(2 * torch.log(255 * o).clamp(min=0))).max())))
+    reach = r * torch.sqrt(2 * torch.log(255 * o).clamp(min=0))
+
+    def alpha_count(pu, pv, uu, vv, rr, oo):
+        inside = (pu >= 0) & (pu < width) & (pv >= 0) & (pv < height)
+        a = (oo * torch.exp(-((pu - uu) ** 2 + (pv - vv) ** 2) / (2 * rr * rr))).clamp(max=0.99)
+        return int((inside & (a >= ALPHA_MIN)).sum())
+
+    small, window = reach <= 8, 9
     total = 0
-    for dy in range(-reach, reach + 1):
-        for dx in range(-reach, reach + 1):
-            pu, pv = torch.round(u) + dx, torch.round(v) + dy
-            inside = (pu >= 0) & (pu < width) & (pv >= 0) & (pv < height)
-            a = (o * torch.exp(-((pu - u) ** 2 + (pv - v) ** 2) / (2 * r * r))).clamp(max=0.99)
-            total += int((inside & (a >= ALPHA_MIN)).sum())
+    for dy in range(-window, window + 1):
+        for dx in range(-window, window + 1):
+            pu, pv = torch.round(u[small]) + dx, torch.round(v[small]) + dy
+            total += alpha_count(pu, pv, u[small], v[small], r[small], o[small])
+    for i in torch.nonzero(~small)[:, 0].tolist():
+        c, cu, cv = int(math.ceil(float(reach[i]))) + 1, float(u[i]), float(v[i])
+        x0, x1 = max(0, math.floor(cu) - c), min(width, math.floor(cu) + c + 1)
+        y0, y1 = max(0, math.floor(cv) - c), min(height, math.floor(cv) + c + 1)
+        if x0 < x1 and y0 < y1:
+            xs, ys = torch.arange(x0, x1, dtype=u.dtype), torch.arange(y0, y1, dtype=u.dtype)
+            pv, pu = torch.meshgrid(ys, xs, indexing="ij")
+            total += alpha_count(pu, pv, u[i], v[i], r[i], o[i])
     return total
 
 
@@ -112,9 +131,33 @@ def median_ms(fn, runs: int) -> tuple[float, float]:
     return 1e3 * statistics.median(wall), 1e3 * statistics.median(cpu)
 
 
-def profile_case(name: str, runs: int, layers: str, grads: str, device: str) -> dict:
-    width, height, frames = CASES[name]
-    tensors = scene(width, height, frames, device)
+def run_scene(run_dir: str, device: str):
+    """(tensors as `scene` returns them, width, height): RUN's checkpoint map at its last pose."""
+    from pathlib import Path
+
+    from panotaichi.map import GaussianMap
+    from panotaichi.pipeline.checkpoint import load_checkpoint
+    from panotaichi.slam.pose import world_to_camera
+
+    with open(Path(run_dir) / "scene.json") as f:
+        meta = json.load(f)
+    (fx, fy, cx, cy), (width, height) = meta["camera"], meta["size"]
+    data = load_checkpoint(Path(run_dir))
+    gmap = GaussianMap(device=device)
+    gmap.load_state_dict(data["core"]["map"])
+    snap = gmap.snapshot()
+    K = torch.tensor([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=torch.float32)
+    means = world_to_camera(snap.means, data["rows"][-1][3])
+    tensors = [means, snap.colors, snap.radius, snap.opacity, snap.sem, snap.sem_radius, snap.sem_opacity, K]
+    return [t.detach().contiguous().to(device) for t in tensors], width, height
+
+
+def profile_case(name: str, runs: int, layers: str, grads: str, device: str, run_dir: str | None = None) -> dict:
+    if name == "run":
+        tensors, width, height = run_scene(run_dir, device)
+    else:
+        width, height, frames = CASES[name]
+        tensors = scene(width, height, frames, device)
     means, rgb, radius, opacity, sem, sem_radius, sem_opacity, K = tensors
     color, semantic = layers in ("both", "color"), layers in ("both", "semantic")
     leaves = [means] if grads == "means" else tensors[:7]
@@ -195,6 +238,7 @@ def main(argv=None) -> int:
     ap.add_argument("--arch", default="cpu", choices=backend.ARCHES)
     ap.add_argument("--cases", default=",".join(CASES), help=f"comma list of {list(CASES)}")
     ap.add_argument("--runs", type=int, default=10)
+    ap.add_argument("--run", default=None, metavar="RUN", help="also time case `run`: RUN/checkpoint.pt's map")
     ap.add_argument("--layers", default="both", choices=["both", "color", "semantic"])
     ap.add_argument(
         "--grads",
@@ -213,8 +257,8 @@ def main(argv=None) -> int:
         "--no-pin", action="store_true", help="leave Taichi's CPU worker threads unpinned (see panotaichi/affinity.py)"
     )
     args = ap.parse_args(argv)
-    names = [c for c in args.cases.split(",") if c]
-    bad = [c for c in names if c not in CASES]
+    names = [c for c in args.cases.split(",") if c] + (["run"] if args.run else [])
+    bad = [c for c in names if c not in CASES and c != "run"]
     if bad:
         print(f"error: unknown case(s) {bad}; choose from {list(CASES)}", file=sys.stderr)
         return 2
@@ -226,7 +270,7 @@ def main(argv=None) -> int:
         return 2
     device = backend.torch_device()
     for name in names:
-        row = profile_case(name, args.runs, args.layers, args.grads, device)
+        row = profile_case(name, args.runs, args.layers, args.grads, device, args.run)
         if args.json:
             print(json.dumps(row), flush=True)
         else:
