@@ -137,15 +137,25 @@ def test_replay_lifts_a_keyframe_from_outside_the_window(tiny_scene):
             assert stats.frames == len(res.window) + len(res.replay)  # the replayed view is trained on
 
 
-def test_a_track_seen_in_enough_frames_keeps_its_region(tiny_scene):
-    cfg = apply_overrides(
+def _anchoring_config(num_regions: int, anchor_after: int) -> Config:
+    """Short lifting on the tiny scene's true poses, with this many regions and binding delay."""
+    return apply_overrides(
         Config(),
         {
             "tracking": {"use_gt_poses": True},
             "mapping": {"iterations": 2},
-            "panoptic": {"warmup_iterations": 3, "iterations": 3, "num_regions": 16, "anchor_after": 2},
+            "panoptic": {
+                "warmup_iterations": 3,
+                "iterations": 3,
+                "num_regions": num_regions,
+                "anchor_after": anchor_after,
+            },
         },
     )
+
+
+def test_a_track_seen_in_enough_frames_keeps_its_region(tiny_scene):
+    cfg = _anchoring_config(num_regions=16, anchor_after=2)
     with open_scene(tiny_scene) as scene:
         core = SlamCore(cfg, scene.intrinsics)
         lifter = PanopticLifter(cfg, scene.intrinsics, scene.categories, core.gmap)
@@ -167,14 +177,7 @@ def test_a_track_seen_in_enough_frames_keeps_its_region(tiny_scene):
 
 
 def test_binding_leaves_regions_free_for_new_tracks(tiny_scene):
-    cfg = apply_overrides(
-        Config(),
-        {
-            "tracking": {"use_gt_poses": True},
-            "mapping": {"iterations": 2},
-            "panoptic": {"warmup_iterations": 3, "iterations": 3, "num_regions": 4, "anchor_after": 1},
-        },
-    )
+    cfg = _anchoring_config(num_regions=4, anchor_after=1)
     with open_scene(tiny_scene) as scene:
         core = SlamCore(cfg, scene.intrinsics)
         lifter = PanopticLifter(cfg, scene.intrinsics, scene.categories, core.gmap)
