@@ -262,6 +262,10 @@ def main(argv=None) -> int:
     if bad:
         print(f"error: unknown case(s) {bad}; choose from {list(CASES)}", file=sys.stderr)
         return 2
+    missing = [f for f in ("scene.json", "checkpoint.pt") if args.run and not os.path.isfile(os.path.join(args.run, f))]
+    if missing:
+        print(f"error: --run {args.run}: not a run folder with a checkpoint (no {', '.join(missing)})", file=sys.stderr)
+        return 2
     try:
         with contextlib.redirect_stdout(sys.stderr):
             backend.init(arch=args.arch, pin_workers=not args.no_pin)
