@@ -63,6 +63,8 @@ class TrackingConfig:
     coarse_factor: int = 2
     cull_margin: float = 0.1  # render the Gaussians within this share of the image size of the predicted view; 0 = all
     use_gt_poses: bool = False  # mapping-only run on the dataset's poses (--gt-poses)
+    init: str = "velocity"  # starting guess: velocity (Eq. 8) | odometry (ICP from the last frame, slam/odometry.py)
+    odometry_method: str = "point_to_plane"  # point_to_plane | hybrid | intensity (Open3D's)
 
 
 @dataclass(frozen=True)
@@ -361,6 +363,10 @@ AT_LEAST_ONE = {
 }
 FRACTIONS = {"segment.confidence", "segment.iou", "panoptic.confidence_threshold", "map.init_opacity"}
 POSITIVE_FRACTIONS = {"panoptic.sample_tiles"}
+CHOICES = {
+    "tracking.init": ("velocity", "odometry"),
+    "tracking.odometry_method": ("point_to_plane", "hybrid", "intensity"),
+}
 
 
 def validate(cfg: Config) -> Config:
@@ -371,6 +377,8 @@ def validate(cfg: Config) -> Config:
             key, v = f"{sec.name}.{f.name}", getattr(section, f.name)
             if isinstance(v, bool):
                 continue
+            if key in CHOICES and v not in CHOICES[key]:
+                raise ConfigError(f"{key} = {v!r}: expected one of {', '.join(CHOICES[key])}")
             low = 1 if key in AT_LEAST_ONE else 0
             if isinstance(v, int) and v < low:
                 raise ConfigError(f"{key} = {v}: must be at least {low}")

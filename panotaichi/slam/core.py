@@ -22,6 +22,7 @@ from panotaichi.map.render import render_snapshot
 from panotaichi.slam.densify import densify_mask, gaussians_from_pixels
 from panotaichi.slam.keyframes import Keyframes, View, view_from_state, view_of, view_state
 from panotaichi.slam.mapping import map_window
+from panotaichi.slam.odometry import FrameOdometry
 from panotaichi.slam.pose import constant_velocity, world_to_camera
 from panotaichi.slam.tracking import TrackResult, track_frame
 from panotaichi.types import Frame, Intrinsics, RenderOutput
@@ -55,6 +56,8 @@ class SlamCore:
         self._init_added = 0
         self._snapshot: MapSnapshot | None = None
         self._gen = torch.Generator().manual_seed(cfg.mapping.seed)
+        use_odometry = cfg.tracking.init == "odometry" and not cfg.tracking.use_gt_poses
+        self._odometry = FrameOdometry(intrinsics, cfg.tracking.odometry_method) if use_odometry else None
 
     # -- tracking ------------------------------------------------------------------------------
     def track(self, frame: Frame) -> TrackResult:
@@ -64,18 +67,26 @@ class SlamCore:
         if tcfg.use_gt_poses and frame.pose_gt is None:
             raise InputError(f"frame {frame.name} has no ground-truth pose (tracking.use_gt_poses is set)")
         loss, iterations = 0.0, 0
+        step = self._odometry.step(frame) if self._odometry is not None else None
         if self._init_index is None:
             pose = np.eye(4) if frame.pose_gt is None else np.asarray(frame.pose_gt, np.float64)
             self._initialise(view_of(frame, pose, self.device))
         elif tcfg.use_gt_poses:
             pose = np.asarray(frame.pose_gt, np.float64)
         else:
-            guess = constant_velocity(*self._recent) if len(self._recent) == 2 else self._recent[-1]
+            guess = self._guess(step)
             view = view_of(frame, guess, self.device)
             pose, loss, iterations = track_frame(self._snapshot, view, guess, self.intrinsics, tcfg)
         self.poses[frame.index] = pose
         self._recent = (self._recent + [pose])[-2:]
         return TrackResult(pose, float(loss), iterations, time.perf_counter() - t0)
+
+    def _guess(self, step: np.ndarray | None) -> np.ndarray:
+        """Tracking's starting pose: the last pose moved by the odometry step where there is one,
+        else constant velocity (Eq. 8), else the last pose."""
+        if step is not None:
+            return self._recent[-1] @ step
+        return constant_velocity(*self._recent) if len(self._recent) == 2 else self._recent[-1]
 
     def _initialise(self, view: View) -> None:
         """One Gaussian per valid depth pixel (every map.init_subsample-th), PanoSLAM's rule."""
@@ -133,10 +144,12 @@ class SlamCore:
         return [(rest[i].frame, rest[i].c2w) for i in pick]
 
     def _densify(self, view: View) -> int:
-        """Add Gaussians where the paper's densification mask (Eq. 5) is set; caller holds the lock."""
+        """Add Gaussians where the paper's densification mask (Eq. 5) is set; caller holds the lock.
+        Without the panoptic stages the semantic layer never trains, so its silhouette is left out."""
+        layers = "both" if self.cfg.panoptic.enabled else "color"
         with torch.no_grad():
             snap = self.gmap.activated()
-            out = render_snapshot(snap, world_to_camera(snap.means, view.c2w), self.intrinsics, layers="both")
+            out = render_snapshot(snap, world_to_camera(snap.means, view.c2w), self.intrinsics, layers=layers)
             mask = densify_mask(out, view.depth, self.cfg.densify)
         means, colors, radius = gaussians_from_pixels(
             view.color, view.depth, mask, view.c2w, self.intrinsics, self.cfg.map.init_subsample
@@ -177,4 +190,6 @@ class SlamCore:
             self.scene_radius = float(d["scene_radius"])
             self._gen.set_state(d["rng"])
             self.keyframes.generator.set_state(d["keyframe_rng"])
+            if self._odometry is not None:
+                self._odometry.reset()
             self._snapshot = self.gmap.snapshot() if self.gmap.n else None
