@@ -164,6 +164,24 @@ def test_densification_adds_only_where_the_mask_says(frames):
     assert bool(mask[v, u].all())
 
 
+@pytest.mark.parametrize("panoptic", [True, False])
+def test_semantic_holes_densify_only_with_the_panoptic_stages(frames, panoptic):
+    intr, fs = frames
+    core = SlamCore(_fast(mapping={"iterations": 5}, panoptic={"enabled": panoptic}), intr)
+    core.track(fs[0])
+    core.map(fs[0], fs[0].pose_gt)
+    view = view_of(fs[0], fs[0].pose_gt, "cpu")
+    with core.gmap.lock, torch.no_grad():
+        core.gmap.param("sem_opacity_logit")[:] = -10.0  # the semantic layer transparent
+        added = core._densify(view)
+        optical = densify_mask(core.render(view.c2w, layers="color"), view.depth, core.cfg.densify)
+    assert int(optical.sum()) < 0.02 * optical.numel()  # the optical layer has no holes
+    if panoptic:
+        assert added == int((view.depth > 0).sum())  # everywhere the frame has depth
+    else:
+        assert added == int(optical.sum())
+
+
 def test_prune_mask_drops_transparent_and_oversized():
     gmap = GaussianMap()
     radius = torch.tensor([0.01, 0.01, 0.5, 0.02])
