@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from panotaichi import backend
-from panotaichi.kernels.jobs import project_and_bin
+from panotaichi.kernels.jobs import keep_tiles, project_and_bin
 from panotaichi.kernels.config import KernelConfig
 from panotaichi.kernels.tile_sort import DIGIT, SMALL
 from tests.helpers.kernel_scenes import PATHS, make_scene
@@ -97,3 +97,19 @@ def test_one_depth_for_a_whole_tile(gpu):
     tensors[0][:, 2] = 1.5  # every key equal: the order is the index order
     want = assert_binned(tensors, K, 30, 20, 8, gpu)
     assert max(want, key=len) == list(range(400))
+
+
+def test_keep_tiles_against_a_loop_over_the_tiles():
+    g = torch.Generator().manual_seed(4)
+    counts = torch.randint(0, 6, (23,), generator=g, dtype=torch.int32)
+    counts[[0, 7, 22]] = 0  # empty tiles, first and last among them
+    tile_start = torch.zeros(24, dtype=torch.int32)
+    tile_start[1:] = counts.cumsum(0)
+    pairs = torch.randint(0, 1000, (int(tile_start[-1]),), generator=g, dtype=torch.int32)
+    some = torch.rand(23, generator=g) < 0.4
+    for tiles in (some, torch.zeros(23, dtype=torch.bool), torch.ones(23, dtype=torch.bool)):
+        start, kept = keep_tiles(tile_start, pairs, tiles)
+        lists = [pairs[tile_start[t] : tile_start[t + 1]] if tiles[t] else pairs[:0] for t in range(23)]
+        assert torch.equal(kept, torch.cat(lists))
+        assert torch.equal(start[1:] - start[:-1], torch.tensor([len(x) for x in lists], dtype=torch.int32))
+        assert int(start[0]) == 0 and start.dtype == tile_start.dtype

@@ -62,11 +62,14 @@ def keep_tiles(tile_start, pairs, tiles):
     tile_start (T+1,) int32, pairs (P,) int32 as from bin_pairs. A tile with an empty list
     renders as empty space (T = 1, nothing accumulated) and adds no gradient."""
     counts = tile_start[1:] - tile_start[:-1]
-    pair_tile = torch.repeat_interleave(torch.arange(counts.numel(), device=counts.device), counts)
     kept = torch.where(tiles, counts, torch.zeros_like(counts))
     start = torch.zeros_like(tile_start)
     torch.cumsum(kept, 0, out=start[1:])
-    return start, pairs[tiles[pair_tile]]
+    total = int(start[-1])
+    # A kept pair's old position is its new one plus its tile's shift: work in the kept pairs
+    # only, not a tile id per pair of the whole list (0.4 against 2.4-8 ms at 150k pairs).
+    shift = torch.repeat_interleave((tile_start[:-1] - start[:-1]).long(), kept.long(), output_size=total)
+    return start, pairs[shift + torch.arange(total, device=pairs.device)]
 
 
 def forward_job(cfg: KernelConfig, means, radius, opacity, vals, k4, width, height, tiles=None):
