@@ -246,23 +246,24 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 
 # The budgets `stream --budget` chooses between (auto: cpu when Taichi runs on the CPU), a layer
 # between the dataset preset and --config. "paper" is the presets' settings as they are. "cpu"
-# is the cheapest that still tracks well on two cores: frames at most 320 px wide, a quarter to
-# a sixth of SplaTAM's iterations (the figures are in docs/PERFORMANCE.md), half the lifting
-# steps, each scoring 2048 pixels of an eighth of the view's labelled tiles and rendering only
-# those tiles, the map's renders recorded every 5th frame; on
-# real sensor data, more tracking iterations with a loss led by depth (configs/cpu-fast-real.toml
-# says why).
+# is the cheapest that still tracks well on two cores (the figures are in docs/PERFORMANCE.md):
+# frames at most 320 px wide; on rendered depth (Replica, synthetic) tracking starts from RGB-D
+# odometry and refines it in 4 steps against the map, SplaTAM's mapping cut to 8 iterations;
+# half the lifting steps, each scoring 2048 pixels of an eighth of the view's labelled tiles and
+# rendering only those tiles; the map's renders recorded every 5th frame. On real sensor data,
+# where odometry starts no closer than constant velocity, tracking keeps constant velocity and
+# more iterations with a loss led by depth (configs/cpu-fast-real.toml says why).
 REAL_LAYOUTS = ("tum", "7scenes", "scannet", "mcap")
 BUDGETS = ("auto", "paper", "cpu")
 _CPU_BUDGET: dict[str, dict[str, Any]] = {
     "reader": {"max_width": 320},
-    "tracking": {"iterations": 18, "coarse_iterations": 12},
+    "tracking": {"init": "odometry", "iterations": 4, "coarse_iterations": 0},
     "mapping": {"iterations": 8},
     "panoptic": {"iterations": 15, "sample_pixels": 2048, "sample_tiles": 0.125},
     "record": {"renders_every": 5},
 }
 _CPU_BUDGET_REAL: dict[str, dict[str, Any]] = {
-    "tracking": {"iterations": 40, "coarse_iterations": 24, "color_weight": 0.1},
+    "tracking": {"init": "velocity", "iterations": 40, "coarse_iterations": 24, "color_weight": 0.1},
     "mapping": {"iterations": 20},
 }
 

@@ -326,7 +326,8 @@ def test_cpu_budget_below_config_and_options(tmp_path):
     wide = tiny_scene(tmp_path / "wide", frames=2, size="640x480")
     parse = build_parser().parse_args
     cpu = build_config(parse(["stream", str(wide)]), budget="cpu")
-    assert (cpu.tracking.iterations, cpu.mapping.iterations, cpu.record.renders_every) == (18, 8, 5)
+    assert (cpu.tracking.iterations, cpu.mapping.iterations, cpu.record.renders_every) == (4, 8, 5)
+    assert cpu.tracking.init == "odometry"
     with open_scene(wide, cpu.reader) as s:
         assert (s.intrinsics.width, s.intrinsics.height) == (320, 240)
     paper = build_config(parse(["stream", str(wide)]), budget="paper")
@@ -355,12 +356,14 @@ def test_cpu_budget_below_config_and_options(tmp_path):
     seven = write_7scenes(tmp_path / "seven", make_frames(2))
     real = build_config(parse(["stream", str(seven)]), budget="cpu")  # sensor data: more tracking, led by depth
     assert (real.tracking.iterations, real.tracking.color_weight, real.mapping.iterations) == (40, 0.1, 20)
+    assert real.tracking.init == "velocity"
 
 
 def test_stream_says_which_budget_it_chose(scene, tmp_path, capsys):
     assert main(["stream", str(scene), "--out", str(tmp_path / "r"), "--max-frames", "2", "--no-panoptic", *FAST]) == 0
     err = capsys.readouterr().err
-    assert "budget cpu (chosen for the CPU): 40x30 frames, 4 tracking / 4 mapping iterations" in err
+    said = "budget cpu (chosen for the CPU): 40x30 frames, 4 tracking (from RGB-D odometry) / 4 mapping iterations"
+    assert said in err
     assert "--budget paper" in err
     assert (
         main(

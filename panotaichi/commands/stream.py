@@ -190,8 +190,9 @@ def budget_line(budget: str, cfg: Config, args: argparse.Namespace, native) -> s
     t, m = cfg.tracking, cfg.mapping
     chosen = "chosen for the CPU" if args.budget == "auto" and budget == "cpu" else "asked for"
     other = "--budget paper for the paper's" if budget == "cpu" else "--budget cpu for two cores"
+    start = " (from RGB-D odometry)" if t.init == "odometry" and not t.use_gt_poses else ""
     return (
-        f"budget {budget} ({chosen}): {size} frames, {t.iterations} tracking / {m.iterations} mapping "
+        f"budget {budget} ({chosen}): {size} frames, {t.iterations} tracking{start} / {m.iterations} mapping "
         f"iterations per frame; {other}, --size / --config / --set to tune"
     )
 
