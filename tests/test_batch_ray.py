@@ -64,7 +64,8 @@ def test_batch_two_complete_one_failed_then_rerun_skips_them(tmp_path, capsys):
     stamps, _ = read_tum_trajectory(out / "c" / "trajectory.txt")  # the run folder keeps what it did
     assert 1 <= len(stamps) <= 2 and (out / "c" / "checkpoint.pt").is_file()
     assert rows["mean"]["status"] == "2 complete"
-    assert float(rows["mean"]["ate_cm"]) == pytest.approx((float(rows["a"]["ate_cm"]) + float(rows["b"]["ate_cm"])) / 2)
+    mean_ate = (float(rows["a"]["ate_cm"]) + float(rows["b"]["ate_cm"])) / 2
+    assert float(rows["mean"]["ate_cm"]) == pytest.approx(mean_ate, abs=5e-7)  # the mean row has 6 decimals
     md = (out / "summary.md").read_text()
     assert "| **mean of 2 complete** |" in md and "- c (failed): stage tracking failed at frame 2" in md
     assert (out / "summary.png").read_bytes()[:4] == b"\x89PNG"

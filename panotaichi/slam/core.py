@@ -22,7 +22,6 @@ from panotaichi.map.render import render_snapshot
 from panotaichi.slam.densify import densify_mask, gaussians_from_pixels
 from panotaichi.slam.keyframes import Keyframes, View, view_from_state, view_of, view_state
 from panotaichi.slam.mapping import map_window
-from panotaichi.slam.odometry import FrameOdometry
 from panotaichi.slam.pose import constant_velocity, world_to_camera
 from panotaichi.slam.tracking import TrackResult, track_frame
 from panotaichi.types import Frame, Intrinsics, RenderOutput
@@ -57,7 +56,11 @@ class SlamCore:
         self._snapshot: MapSnapshot | None = None
         self._gen = torch.Generator().manual_seed(cfg.mapping.seed)
         use_odometry = cfg.tracking.init == "odometry" and not cfg.tracking.use_gt_poses
-        self._odometry = FrameOdometry(intrinsics, cfg.tracking.odometry_method) if use_odometry else None
+        self._odometry = None
+        if use_odometry:  # open3d only where it is asked for: the core runs without it (tools/gpu_check.py)
+            from panotaichi.slam.odometry import FrameOdometry
+
+            self._odometry = FrameOdometry(intrinsics, cfg.tracking.odometry_method)
 
     # -- tracking ------------------------------------------------------------------------------
     def track(self, frame: Frame) -> TrackResult:
