@@ -248,7 +248,8 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 # between the dataset preset and --config. "paper" is the presets' settings as they are. "cpu"
 # is the cheapest that still tracks well on two cores (the figures are in docs/PERFORMANCE.md):
 # frames at most 320 px wide; on rendered depth (Replica, synthetic) tracking starts from RGB-D
-# odometry and refines it in 4 steps against the map, SplaTAM's mapping cut to 8 iterations;
+# odometry and refines it in 4 steps of a tenth of the usual size against the map, SplaTAM's
+# mapping cut to 8 iterations;
 # half the lifting steps, each scoring 2048 pixels of an eighth of the view's labelled tiles and
 # rendering only those tiles; the map's renders recorded every 5th frame. On real sensor data,
 # where odometry starts no closer than constant velocity, tracking keeps constant velocity and
@@ -257,13 +258,22 @@ REAL_LAYOUTS = ("tum", "7scenes", "scannet", "mcap")
 BUDGETS = ("auto", "paper", "cpu")
 _CPU_BUDGET: dict[str, dict[str, Any]] = {
     "reader": {"max_width": 320},
-    "tracking": {"init": "odometry", "iterations": 4, "coarse_iterations": 0},
     "mapping": {"iterations": 8},
     "panoptic": {"iterations": 15, "sample_pixels": 2048, "sample_tiles": 0.125},
     "record": {"renders_every": 5},
 }
+_CPU_BUDGET_RENDERED: dict[str, dict[str, Any]] = {
+    # steps a tenth of SplaTAM's: the odometry's guess is far closer than constant velocity's
+    "tracking": {
+        "init": "odometry",
+        "iterations": 4,
+        "coarse_iterations": 0,
+        "lr_rotation": 4e-5,
+        "lr_translation": 2e-4,
+    },
+}
 _CPU_BUDGET_REAL: dict[str, dict[str, Any]] = {
-    "tracking": {"init": "velocity", "iterations": 40, "coarse_iterations": 24, "color_weight": 0.1},
+    "tracking": {"iterations": 40, "coarse_iterations": 24, "color_weight": 0.1},
     "mapping": {"iterations": 20},
 }
 
@@ -275,9 +285,8 @@ def budget_overrides(budget: str, layout: str | None) -> dict[str, dict[str, Any
     if budget == "paper":
         return {}
     out = {sec: dict(values) for sec, values in _CPU_BUDGET.items()}
-    if layout in REAL_LAYOUTS:
-        for sec, values in _CPU_BUDGET_REAL.items():
-            out.setdefault(sec, {}).update(values)
+    for sec, values in (_CPU_BUDGET_REAL if layout in REAL_LAYOUTS else _CPU_BUDGET_RENDERED).items():
+        out.setdefault(sec, {}).update(values)
     return out
 
 

@@ -327,7 +327,7 @@ def test_cpu_budget_below_config_and_options(tmp_path):
     parse = build_parser().parse_args
     cpu = build_config(parse(["stream", str(wide)]), budget="cpu")
     assert (cpu.tracking.iterations, cpu.mapping.iterations, cpu.record.renders_every) == (4, 8, 5)
-    assert cpu.tracking.init == "odometry"
+    assert cpu.tracking.init == "odometry" and cpu.tracking.lr_translation == 2e-4
     with open_scene(wide, cpu.reader) as s:
         assert (s.intrinsics.width, s.intrinsics.height) == (320, 240)
     paper = build_config(parse(["stream", str(wide)]), budget="paper")
@@ -356,7 +356,7 @@ def test_cpu_budget_below_config_and_options(tmp_path):
     seven = write_7scenes(tmp_path / "seven", make_frames(2))
     real = build_config(parse(["stream", str(seven)]), budget="cpu")  # sensor data: more tracking, led by depth
     assert (real.tracking.iterations, real.tracking.color_weight, real.mapping.iterations) == (40, 0.1, 20)
-    assert real.tracking.init == "velocity"
+    assert real.tracking.init == "velocity" and real.tracking.lr_rotation == 2e-3  # the preset's steps
 
 
 def test_stream_says_which_budget_it_chose(scene, tmp_path, capsys):
