@@ -77,6 +77,7 @@ class DensifyConfig:
 class MappingConfig:
     iterations: int = 60
     keyframe_every: int = 5
+    every: int = 1  # map every n-th frame and every keyframe; the frames between are tracked only
     window: int = 24  # frames optimised per mapping step (current + best-overlap keyframes)
     ssim_weight: float = 0.2
     color_weight: float = 0.5
@@ -359,6 +360,7 @@ def parse_set(items: list[str]) -> dict[str, dict[str, str]]:
 AT_LEAST_ONE = {
     "reader.stride",
     "mapping.keyframe_every",
+    "mapping.every",
     "mapping.window",
     "panoptic.num_regions",
     "panoptic.hidden",

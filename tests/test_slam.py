@@ -307,6 +307,25 @@ def test_short_run_keeps_ate_small(frames):
     assert ate < 0.01, f"ATE {100 * ate:.2f} cm"
 
 
+def test_mapping_every_nth_frame_and_every_keyframe(frames):
+    intr, fs = frames
+    cfg = _fast(mapping={"iterations": 3, "every": 3, "keyframe_every": 4}, tracking={"use_gt_poses": True})
+    core = SlamCore(cfg, intr)
+    mapped = []
+    for f in fs[:9]:
+        core.track(f)
+        before = (core.gmap.n, core._snapshot)
+        m = core.map(f, f.pose_gt)
+        if m.iterations:
+            mapped.append(f.index)
+            assert m.window[0][0] is f
+        else:  # tracked only: the map, its snapshot and the keyframes untouched, nothing to lift
+            assert (m.window, m.replay, m.added, m.is_keyframe) == ([], [], 0, False)
+            assert core.gmap.n == before[0] and core._snapshot is before[1]
+    assert mapped == [0, 3, 4, 6, 8]
+    assert [v.frame.index for v in core.keyframes.views] == [0, 4, 8]
+
+
 def test_gt_poses_and_checkpoint_roundtrip(frames):
     intr, fs = frames
     cfg = _fast(mapping={"iterations": 5}, tracking={"iterations": 10, "use_gt_poses": True})

@@ -249,7 +249,8 @@ class RecordingStage:
             scalars["tracking/iterations"] = tr.iterations
         if mp is not None:
             scalars["map/gaussians"] = mp.n_gaussians
-            scalars["mapping/loss"] = mp.loss
+            if mp.iterations:
+                scalars["mapping/loss"] = mp.loss
         if lift is not None:
             scalars["lifting/loss"] = lift.loss
         for st, s in frame.results.seconds.items():

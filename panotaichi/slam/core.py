@@ -107,9 +107,13 @@ class SlamCore:
 
     # -- mapping -------------------------------------------------------------------------------
     def map(self, frame: Frame, pose: np.ndarray) -> MapResult:
-        """Densify at `pose`, then optimise the map over the frame and its best-overlapping keyframes."""
+        """Densify at `pose`, then optimise the map over the frame and its best-overlapping keyframes;
+        a frame that is not mapped (`mapping.every`) gets a MapResult with an empty window."""
         t0 = time.perf_counter()
         mcfg = self.cfg.mapping
+        is_keyframe = frame.index % mcfg.keyframe_every == 0
+        if not (is_keyframe or frame.index == self._init_index or frame.index % mcfg.every == 0):
+            return MapResult(False, 0, 0, self.gmap.n, 0.0, 0, time.perf_counter() - t0, [], [])
         view = view_of(frame, pose, self.device)
         with self.gmap.lock:
             added = self._init_added if frame.index == self._init_index else self._densify(view)
@@ -117,7 +121,6 @@ class SlamCore:
             loss, iterations, pruned = map_window(
                 self.gmap, window, self.intrinsics, mcfg, self.scene_radius * mcfg.prune_max_radius_frac, self._gen
             )
-            is_keyframe = frame.index % max(mcfg.keyframe_every, 1) == 0
             if is_keyframe:
                 self.keyframes.add(view)
             self._snapshot = self.gmap.snapshot()
