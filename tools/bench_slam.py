@@ -4,7 +4,7 @@ Two modes:
 
     # run the core itself (tracking then mapping in one thread), to compare settings quickly
     .venv/bin/python tools/bench_slam.py SCENE [--size 320x240] [--max-frames 300]
-        [--set tracking.iterations=30 ...] [--gt-poses] [--eval-every 10] [--json OUT.json]
+        [--budget cpu] [--set tracking.iterations=30 ...] [--gt-poses] [--eval-every 10] [--json OUT.json]
 
     # score the map of a `panotaichi stream` run folder, also one that was stopped early:
     # RUN/checkpoint.pt's map rendered at the poses it tracked (RUN/config.toml gives the settings)
@@ -93,7 +93,7 @@ def bench(args) -> dict:
     if args.gt_poses:
         over.setdefault("tracking", {})["use_gt_poses"] = True
     scene = open_scene(args.scene, load_config(overrides=over).reader)
-    cfg = load_config(preset=args.preset or scene.layout, overrides=over)
+    cfg = load_config(preset=args.preset or scene.layout, overrides=over, budget=args.budget)
     core = SlamCore(cfg, scene.intrinsics)
     est, ref, views, t_track, t_map, iters = [], [], [], [], [], []
     t0 = time.perf_counter()
@@ -135,6 +135,7 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default=None, help="config preset (default: the scene's layout)")
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--gt-poses", action="store_true")
+    ap.add_argument("--budget", default="paper", choices=["paper", "cpu"], help="under --set, as stream's --budget")
     ap.add_argument("--eval-every", type=int, default=10)
     ap.add_argument("--arch", default="cpu")
     ap.add_argument("--json", default="")
