@@ -72,3 +72,27 @@ def test_tracking_starts_from_the_odometry_guess(frames):
 def test_unknown_init_is_a_config_error():
     with pytest.raises(ConfigError, match="tracking.init = 'flow'"):
         apply_overrides(Config(), {"tracking": {"init": "flow"}})
+
+
+def test_the_run_says_where_tracking_started(frames, tmp_path):
+    """A frame without usable depth gets no odometry step: tracking starts from constant velocity,
+    the recording's log says so, and metrics.json's counts (RecordingStage.starts) tell the two apart."""
+    from panotaichi.config import RecordConfig
+    from panotaichi.pipeline.stages import RecordingStage, TrackingStage, Trajectory
+
+    intr, fs = frames
+    cfg = apply_overrides(Config(), {"tracking": {"iterations": 2, "init": "odometry"}, "mapping": {"iterations": 2}})
+    core = SlamCore(cfg, intr)
+    tracking = TrackingStage(core)
+    record = RecordingStage(core, None, Trajectory(tmp_path / "t.txt"), None, cfg=RecordConfig(renders_every=100))
+    blind = fs[3].with_(depth=np.where(np.arange(fs[3].depth.shape[1]) < 4, fs[3].depth, 0.0).astype(np.float32))
+    starts, said = [], []
+    for f in [fs[0], fs[1], fs[2], blind]:
+        f = tracking.process(f)
+        core.map(f, f.results.pose)
+        f = record.process(f)
+        starts.append(f.results.track.start)
+        said.append([text for _, text in f.results.events if "constant velocity" in text])
+    assert starts == ["", "odometry", "odometry", "velocity"]
+    assert said == [[], [], [], ["frame 3: no odometry step, started from constant velocity"]]
+    assert record.starts == {"odometry": 2, "velocity": 1}

@@ -211,6 +211,7 @@ def test_mcap_and_eval(scene, tmp_path):
     )
     metrics = json.loads((run_dir / "metrics.json").read_text())
     assert metrics["status"] == "complete" and metrics["sequential"] is True
+    assert sum(metrics["tracking_starts"].values()) == n - 1  # every frame but the first was tracked
     ev = metrics["eval"]
     assert ev["frames"] == 3 and ev["ate_rmse_cm"] < 5.0 and ev["psnr"] > 10 and "pq" in ev
     assert sorted(p.name for p in (run_dir / "renders").glob("*.png")) == sorted(

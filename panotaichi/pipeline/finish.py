@@ -123,6 +123,8 @@ def _metrics(ctx: RunContext, outcome: Outcome) -> dict:
         "gaussians": int(ctx.core.gmap.n),
         "panoptic": ctx.lifter is not None,
     }
+    if record.starts:  # how often odometry gave tracking its start, and constant velocity stood in
+        metrics["tracking_starts"] = dict(sorted(record.starts.items()))
     if record.ate_cm is not None:
         metrics["ate_rmse_cm_online"] = record.ate_cm
     return metrics

@@ -93,6 +93,9 @@ class TrackingStage:
         res = self.core.track(frame)
         frame.results.pose = np.asarray(res.pose, dtype=np.float64)
         frame.results.track = res
+        if res.start == "velocity" and self.core.cfg.tracking.init == "odometry":
+            said = f"frame {frame.index}: no odometry step, started from constant velocity"
+            frame.results.events.append(("info", said))
         return frame
 
 
@@ -193,6 +196,7 @@ class RecordingStage:
         self.progress = progress
         self.ate_pairs: list[tuple[np.ndarray, np.ndarray]] = []  # (estimated, true) positions (3,)
         self.seconds: dict[str, list[float]] = {}  # stage -> seconds per frame
+        self.starts: dict[str, int] = {}  # tracking's starting guess (TrackResult.start) -> frames
         self.ate_cm: float | None = None
         self._last: int | None = None  # index of the previous frame recorded
 
@@ -247,6 +251,8 @@ class RecordingStage:
         if tr is not None:
             scalars["tracking/loss"] = tr.loss
             scalars["tracking/iterations"] = tr.iterations
+            if tr.start:
+                self.starts[tr.start] = self.starts.get(tr.start, 0) + 1
         if mp is not None:
             scalars["map/gaussians"] = mp.n_gaussians
             if mp.iterations:

@@ -69,7 +69,7 @@ class SlamCore:
         tcfg = self.cfg.tracking
         if tcfg.use_gt_poses and frame.pose_gt is None:
             raise InputError(f"frame {frame.name} has no ground-truth pose (tracking.use_gt_poses is set)")
-        loss, iterations = 0.0, 0
+        loss, iterations, start = 0.0, 0, ""
         step = self._odometry.step(frame) if self._odometry is not None else None
         if self._init_index is None:
             pose = np.eye(4) if frame.pose_gt is None else np.asarray(frame.pose_gt, np.float64)
@@ -78,11 +78,12 @@ class SlamCore:
             pose = np.asarray(frame.pose_gt, np.float64)
         else:
             guess = self._guess(step)
+            start = "odometry" if step is not None else "velocity"
             view = view_of(frame, guess, self.device)
             pose, loss, iterations = track_frame(self._snapshot, view, guess, self.intrinsics, tcfg)
         self.poses[frame.index] = pose
         self._recent = (self._recent + [pose])[-2:]
-        return TrackResult(pose, float(loss), iterations, time.perf_counter() - t0)
+        return TrackResult(pose, float(loss), iterations, time.perf_counter() - t0, start)
 
     def _guess(self, step: np.ndarray | None) -> np.ndarray:
         """Tracking's starting pose: the last pose moved by the odometry step where there is one,

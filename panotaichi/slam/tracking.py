@@ -33,6 +33,7 @@ class TrackResult(NamedTuple):
     loss: float  # the lowest tracking loss reached (the pose returned is the one that reached it)
     iterations: int
     seconds: float
+    start: str = ""  # where tracking started: "odometry", "velocity" (its stand-in where ICP failed too); "" untracked
 
 
 def near_view(
