@@ -5,7 +5,6 @@ from __future__ import annotations
 import functools
 
 import torch
-import torch.nn.functional as F
 
 
 def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, reduce: str = "mean") -> torch.Tensor:
@@ -23,21 +22,26 @@ def masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, redu
 
 
 @functools.lru_cache(maxsize=8)
-def _window_1d(size: int, sigma: float, channels: int, device: str) -> torch.Tensor:
+def _band(n: int, size: int, sigma: float, device: str, dtype: torch.dtype) -> torch.Tensor:
+    """(n,n) B with B[j, i] = g[j - i + size // 2] (0 off the band): x @ B filters the rows of x
+    by the normalised Gaussian window g with zero padding."""
     x = torch.arange(size, dtype=torch.float32) - (size - 1) / 2
     g = torch.exp(-(x**2) / (2 * sigma**2))
-    return (g / g.sum()).expand(channels, 1, 1, size).contiguous().to(device)
+    g = g / g.sum()
+    i = torch.arange(n)
+    tap = i[:, None] - i[None, :] + size // 2
+    inside = (tap >= 0) & (tap < size)
+    return torch.where(inside, g[tap.clamp(0, size - 1)], torch.zeros(())).to(device, dtype)
 
 
 def _blur(planes: torch.Tensor, size: int, sigma: float) -> torch.Tensor:
     """planes (K,H,W) blurred by the normalised Gaussian window (zero padding), a row then a
-    column filter (2 x size taps instead of size^2)."""
-    k = planes.shape[0]
-    w = _window_1d(size, sigma, k, str(planes.device))
-    pad = size // 2
-    return F.conv2d(
-        F.conv2d(planes[None], w, padding=(0, pad), groups=k), w.transpose(2, 3), padding=(pad, 0), groups=k
-    )[0]
+    column filter, each as a product with a banded matrix: half the time of the grouped
+    1-D convolutions forward and backward on the CPU (docs/PERFORMANCE.md)."""
+    k, h, w = planes.shape
+    key = (str(planes.device), planes.dtype)
+    rows = (planes.reshape(k * h, w) @ _band(w, size, sigma, *key)).reshape(k, h, w)
+    return torch.matmul(_band(h, size, sigma, *key).T, rows)
 
 
 def ssim_target(b: torch.Tensor, size: int = 11, sigma: float = 1.5) -> torch.Tensor:
