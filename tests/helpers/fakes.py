@@ -24,6 +24,7 @@ class FakeTrack(NamedTuple):
     loss: float
     iterations: int
     seconds: float
+    start: str = ""
 
 
 class FakeMap(NamedTuple):
