@@ -24,7 +24,8 @@ bag) and write the run folder:
   RUN/map.ply         the Gaussian map (3D Gaussian Splatting PLY layout)
   RUN/renders/        the final map rendered at the evaluated frames (colour + depth PNG)
   RUN/panoptic/       the final map's panoptic labels at the same frames (COCO panoptic)
-  RUN/metrics.json    seconds per stage and frame, frames/s, Gaussians (+ scores with --eval)
+  RUN/metrics.json    seconds per stage and frame, frames/s, Gaussians, how often tracking
+                      started from odometry / constant velocity (+ scores with --eval)
   RUN/config.toml     the full configuration, reusable with --config
   RUN/scene.json      which scene the run was made on (--resume and eval check it)
   RUN/panoptic_pred/  with --segment: the segmenter's 2D labels (as `panotaichi label` writes)
