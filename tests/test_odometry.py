@@ -93,6 +93,6 @@ def test_the_run_says_where_tracking_started(frames, tmp_path):
         f = record.process(f)
         starts.append(f.results.track.start)
         said.append([text for _, text in f.results.events if "constant velocity" in text])
-    assert starts == ["", "odometry", "odometry", "velocity"]
-    assert said == [[], [], [], ["frame 3: no odometry step, started from constant velocity"]]
-    assert record.starts == {"odometry": 2, "velocity": 1}
+    assert starts == ["", "odometry", "odometry", "constant velocity"]
+    assert said == [[], [], [], ["frame 3: no odometry step, tracking started from constant velocity"]]
+    assert record.starts == {"odometry": 2, "constant velocity": 1}

@@ -93,8 +93,8 @@ class TrackingStage:
         res = self.core.track(frame)
         frame.results.pose = np.asarray(res.pose, dtype=np.float64)
         frame.results.track = res
-        if res.start == "velocity" and self.core.cfg.tracking.init == "odometry":
-            said = f"frame {frame.index}: no odometry step, started from constant velocity"
+        if res.start not in ("", "odometry") and self.core.cfg.tracking.init == "odometry":
+            said = f"frame {frame.index}: no odometry step, tracking started from {res.start}"
             frame.results.events.append(("info", said))
         return frame
 

@@ -77,20 +77,21 @@ class SlamCore:
         elif tcfg.use_gt_poses:
             pose = np.asarray(frame.pose_gt, np.float64)
         else:
-            guess = self._guess(step)
-            start = "odometry" if step is not None else "velocity"
+            guess, start = self._guess(step)
             view = view_of(frame, guess, self.device)
             pose, loss, iterations = track_frame(self._snapshot, view, guess, self.intrinsics, tcfg)
         self.poses[frame.index] = pose
         self._recent = (self._recent + [pose])[-2:]
         return TrackResult(pose, float(loss), iterations, time.perf_counter() - t0, start)
 
-    def _guess(self, step: np.ndarray | None) -> np.ndarray:
-        """Tracking's starting pose: the last pose moved by the odometry step where there is one,
-        else constant velocity (Eq. 8), else the last pose."""
+    def _guess(self, step: np.ndarray | None) -> tuple[np.ndarray, str]:
+        """Tracking's starting pose and what gave it (TrackResult.start): the last pose moved by
+        the odometry step where there is one, else constant velocity (Eq. 8), else the last pose."""
         if step is not None:
-            return self._recent[-1] @ step
-        return constant_velocity(*self._recent) if len(self._recent) == 2 else self._recent[-1]
+            return self._recent[-1] @ step, "odometry"
+        if len(self._recent) == 2:
+            return constant_velocity(*self._recent), "constant velocity"
+        return self._recent[-1], "last pose"
 
     def _initialise(self, view: View) -> None:
         """One Gaussian per valid depth pixel (every map.init_subsample-th), PanoSLAM's rule."""

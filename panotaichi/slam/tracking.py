@@ -33,7 +33,7 @@ class TrackResult(NamedTuple):
     loss: float  # the lowest tracking loss reached (the pose returned is the one that reached it)
     iterations: int
     seconds: float
-    start: str = ""  # where tracking started: "odometry", "velocity" (its stand-in where ICP failed too); "" untracked
+    start: str = ""  # "odometry", "constant velocity" or "last pose" (SlamCore._guess); "" untracked
 
 
 def near_view(
