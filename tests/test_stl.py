@@ -158,7 +158,7 @@ def _world_columns(shift_px: int) -> np.ndarray:
 def test_stl_makes_inconsistent_views_agree(persistent):
     # world: columns < 30 are a chair, >= 30 a table. Each view numbers them differently, one view
     # calls the chair a sofa, one view misses part of the table (void) and one bleeds the chair
-    # into the table.
+    # into the table. Every pixel takes its voxel's majority (Eq. 12, keep_segments off).
     views = []
     for t, (shift, chair_id, table_id, chair_cls) in enumerate([(0, 3, 9, 6), (4, 12, 2, 7), (8, 5, 6, 6)]):
         wc = _world_columns(shift)
@@ -168,7 +168,8 @@ def test_stl_makes_inconsistent_views_agree(persistent):
         if t == 2:
             ids[:10, (wc >= 30) & (wc < 32)] = chair_id  # bleeding
         views.append(_plane_view(shift, ids, {chair_id: chair_cls, table_id: 5}, t))
-    stl = SpatialTemporalLifting(STLConfig(voxel_size=0.05, persistent=persistent, min_pixels=5), CATS)
+    cfg = STLConfig(voxel_size=0.05, persistent=persistent, min_pixels=5, keep_segments=False)
+    stl = SpatialTemporalLifting(cfg, CATS)
     res = stl(views)
     for lab, (frame, _) in zip(res.labels, views):
         wc = _world_columns(int(round(frame.pose_gt[0, 3] * 20)))
@@ -210,7 +211,7 @@ def test_votes_follow_a_voxel_table_rehash():
     slots = table.insert(point_keys, max_load=20.0)
     votes = VoteTable()
     votes.add(slots, torch.from_numpy(rng.integers(0, 5, 5000)), torch.from_numpy(rng.integers(0, 3, 5000)))
-    before, share_before = votes.winners(table.capacity)
+    before, share_before = votes.winners(table.capacity)[:2]
     old = KeyTable(1024)
     old.table = table.table.clone()  # the table as it was, to look the keys up in
     table.insert(
@@ -218,7 +219,7 @@ def test_votes_follow_a_voxel_table_rehash():
     )  # overflows: rehash into a larger table
     assert table.capacity > 1024 and table.before_growth is not None
     votes.remap_voxels(table.slot_map())
-    after, share_after = votes.winners(table.capacity)
+    after, share_after = votes.winners(table.capacity)[:2]
     new_slots, old_slots = table.lookup(keys), old.lookup(keys)
     torch.testing.assert_close(after[new_slots], before[old_slots])
     torch.testing.assert_close(share_after[new_slots], share_before[old_slots])
@@ -315,3 +316,26 @@ def test_two_things_the_first_view_merged_are_split_by_the_views_that_do_not(spl
     again = SpatialTemporalLifting(STLConfig(persistent=True, min_pixels=5, split_merged=split), CATS)
     again.load_state_dict(state)
     assert again.split_evidence == stl.split_evidence
+
+
+@pytest.mark.parametrize("keep", [True, False])
+def test_a_segment_keeps_its_shape_unless_most_of_it_is_outvoted(keep):
+    # world: a chair on columns < 20, a table beyond. Three views agree; a fourth bleeds the chair
+    # three columns into the table and hallucinates a sofa on columns 30-34 of the table. The
+    # bleed is a small part of its segment and stays with `keep_segments`; the sofa, outvoted in
+    # all its voxels, becomes table either way.
+    views = []
+    for t in range(4):
+        ids = np.where(np.arange(40) < 20, 10 + t, 20 + t)[None].repeat(30, 0)
+        segs = {10 + t: 6, 20 + t: 5}
+        if t == 3:
+            ids[:, 20:23] = 10 + t
+            ids[:, 30:35] = 40
+            segs[40] = 7
+        views.append(_plane_view(0, ids, segs, t))
+    stl = SpatialTemporalLifting(STLConfig(persistent=True, min_pixels=5, keep_segments=keep), CATS)
+    stl(views[:3])
+    sem = stl(views[3:]).labels[0].semantic()
+    assert (sem[:, 30:35] == 5).all()
+    assert (sem[:, 20:23] == (6 if keep else 5)).all()
+    assert (sem[:, :20] == 6).all() and (sem[:, 23:30] == 5).all()

@@ -15,6 +15,8 @@ key sits in at most one slot (any carrier of k passing a slot before k's positio
 already < k). Lookups probe from home until they meet the key or an empty slot.
 """
 
+from typing import NamedTuple
+
 import taichi as ti
 import torch
 
@@ -247,6 +249,13 @@ def voxel_keys(depth: torch.Tensor, c2w: torch.Tensor, K, voxel_size: float) -> 
     return keys
 
 
+class Winners(NamedTuple):
+    label: torch.Tensor  # (V,) int64 winning label per voxel, -1 where no votes
+    share: torch.Tensor  # (V,) float32 votes / total (0 where none)
+    votes: torch.Tensor  # (V,) int32 the winner's votes
+    total: torch.Tensor  # (V,) int32 all votes in the voxel
+
+
 class VoteTable:
     """Votes for (voxel, label) pairs, in Taichi hash tables, accumulated over `add` calls.
 
@@ -309,20 +318,23 @@ class VoteTable:
             counts.index_add_(0, dst, counts[src])
             counts[src] = 0
 
-    def winners(self, n_voxels: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """(label (n_voxels,) int64, -1 where no votes; share (n_voxels,) float32 = the winner's
-        votes / all votes in its voxel)."""
+    def winners(self, n_voxels: int) -> "Winners":
+        """Each voxel's winning label, its votes and all votes there (see `Winners`)."""
         best = torch.full((n_voxels,), -1, dtype=torch.int64, device=self.device)
         total = torch.zeros(n_voxels, dtype=torch.int32, device=self.device)
         backend.launch(_best_label, self.pairs.table, self.votes, self.pixels, best, total)
         has = best >= 0
         label = torch.where(has, best & _MAX_LABEL, torch.full_like(best, -1))
-        share = torch.where(
-            has,
-            (best >> 47).to(torch.float32) / total.clamp(min=1).to(torch.float32),
-            torch.zeros(n_voxels, device=self.device),
-        )
-        return label, share
+        votes = self.support(torch.arange(n_voxels, device=self.device), label)  # not saturated as in best
+        share = votes.to(torch.float32) / total.clamp(min=1).to(torch.float32)
+        return Winners(label, share, votes, total)
+
+    def support(self, slots: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+        """(M,) int32 votes for label `labels[i]` in voxel `slots[i]` (0 where none or -1)."""
+        asked = (slots >= 0) & (labels >= 0)
+        keys = torch.where(asked, (slots << _LABEL_BITS) | labels.clamp(min=0), torch.full_like(slots, EMPTY))
+        pair = self.pairs.lookup(keys)
+        return torch.where(pair >= 0, self.votes[pair.clamp(min=0)], torch.zeros_like(pair, dtype=torch.int32))
 
     def remap_voxels(self, voxel_map: torch.Tensor) -> None:
         """The voxel table was rehashed: voxel_map (old_capacity,) int64 gives each old slot's new one."""
@@ -351,4 +363,5 @@ def majority_vote(
         table.votes.copy_(table.pixels)  # one vote per pixel
     else:
         table.add(slots, labels, views, view_weights)
-    return table.winners(n_voxels)
+    won = table.winners(n_voxels)
+    return won.label, won.share

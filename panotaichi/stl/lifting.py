@@ -32,7 +32,13 @@ is off by default: a view that gives a whole stuff segment the wrong class then 
 wrong track everywhere, and the map came out worse with it (docs/PANOPTIC.md).
 
 Then every voxel votes and each pixel takes its voxel's winner; void pixels with depth take it
-too, so labels seen in one view fill holes of another. A view casts one vote per track it shows
+too, so labels seen in one view fill holes of another. With `keep_segments` a labelled pixel
+takes it only where its segment is outvoted (its track has fewer votes than the winner) in more
+than half of the segment's pixels: a segment that other views contradict, a hallucinated or
+misclassified one, is relabelled; one that only its boundary voxels contradict keeps its shape.
+A 5 cm voxel that holds the edges of two objects gets a vote for each from every view that sees
+both, and the tie went to one of them for all its pixels: per pixel, STL's labels scored below
+the pseudo-labels they came from (docs/PANOPTIC.md). A view casts one vote per track it shows
 in a voxel, not one per pixel: a close view puts many pixels into a voxel that a far view hits
 with a few, and would otherwise outvote every other view there (ties go to the track with more
 pixels). All in Taichi (`VoteTable`): a hash table of (voxel, track, view) triples dedupes the
@@ -173,24 +179,39 @@ class SpatialTemporalLifting:
             pick = torch.from_numpy(np.repeat(new, h * w)).to(self.device)
             views = torch.arange(len(frames), device=self.device).repeat_interleave(h * w)
             self.votes.add(slots_t[pick], torch.from_numpy(tracks.reshape(-1)).to(self.device)[pick], views[pick])
-        winner_t, share_t = self.votes.winners(self.table.capacity)
+        won = self.votes.winners(self.table.capacity)
         kernel_s += time.perf_counter() - tk
-        winner, share = winner_t.cpu().numpy(), share_t.cpu().numpy()
+        winner, best_votes, total = won.label.cpu().numpy(), won.votes.cpu().numpy(), won.total.cpu().numpy()
         seen = winner >= 0
         self.memory[seen] = winner[seen]
 
         labels, confidence = [], []
         for t in range(len(frames)):
-            s = slots[t]
-            has_vox = s >= 0
+            s, s_t = slots[t], slots_t[t * h * w : (t + 1) * h * w]
+            at = np.maximum(s, 0)
             refined = tracks[t].copy()
-            vox_label = np.where(has_vox, winner[np.maximum(s, 0)], -1)
-            take = has_vox & (vox_label >= 0) & ((refined >= 0) | cfg.fill_void)
+            vox_label = np.where(s >= 0, winner[at], -1)
+            take = (vox_label >= 0) & ((refined >= 0) | cfg.fill_void)
+            if cfg.keep_segments:
+                take &= ~self._kept(refined, s, self._support(s_t, refined), best_votes[at])
             refined[take] = vox_label[take]
-            conf = np.where(take, share[np.maximum(s, 0)], 0.0).astype(np.float32)
+            conf = self._support(s_t, refined) / np.maximum(total[at], 1)
             labels.append(self._to_labels(refined.reshape(h, w)))
-            confidence.append(conf.reshape(h, w))
+            confidence.append(conf.astype(np.float32).reshape(h, w))
         return LiftResult(labels, confidence, time.perf_counter() - start, kernel_s, int((keys != EMPTY).sum()))
+
+    def _support(self, slots_t: torch.Tensor, tracks: np.ndarray) -> np.ndarray:
+        """(M,) votes for each pixel's track (-1 = none) in its voxel (slots_t (M,))."""
+        return self.votes.support(slots_t, torch.from_numpy(tracks).to(self.device)).cpu().numpy()
+
+    def _kept(self, own: np.ndarray, slots: np.ndarray, own_votes: np.ndarray, best_votes: np.ndarray) -> np.ndarray:
+        """(H*W,) bool: pixels of segments that keep their own track, those with at most half of
+        their pixels outvoted (their track has fewer votes in the pixel's voxel than the winner).
+        own: (H*W,) the frame's track per pixel (-1 = void); slots, own_votes, best_votes: (H*W,)."""
+        placed = (own >= 0) & (slots >= 0)
+        n = len(self.track_thing)
+        outvoted = np.bincount(own[placed & (own_votes < best_votes)], minlength=n)
+        return (own >= 0) & (2 * outvoted <= np.bincount(own[placed], minlength=n))[np.maximum(own, 0)]
 
     def recall(self, frame: Frame, pose: np.ndarray) -> PanopticLabels:
         """The labels the voxel memory holds for a frame's pixels (a frame lifted before, with
