@@ -108,6 +108,7 @@ class PanopticConfig:
     lr_head: float = 1e-3
     confidence_threshold: float = 0.5
     overlap_threshold: float = 0.8
+    min_area: float = 0.001  # at inference, regions holding less of the image are void
     iterations: int = 30  # per lifting call after the warm-up
     no_object_weight: float = 0.1  # CE weight of the no-object class (MaskFormer's eos_coef)
     sample_pixels: int = 4096  # labelled pixels drawn per view and iteration (0: all of them, Eq. 13)

@@ -174,3 +174,5 @@ def test_inference_rules():
     valid[:10] = False  # nothing rendered there
     ids, _ = panoptic_inference(ml, cl, CLASS_IDS, ISTHING, 0.5, 0.8, valid)
     assert (ids[:10] == 0).all() and (ids[10:40] == 1).all()
+    ids, segs = panoptic_inference(ml, cl, CLASS_IDS, ISTHING, 0.5, 0.8, min_pixels=25)
+    assert (ids[40:80] == 0).all() and set(segs) == {1}  # each wall region holds 20 pixels: too small

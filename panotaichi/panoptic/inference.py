@@ -3,8 +3,9 @@
 Regions whose best class is no-object or whose confidence is below `confidence_threshold` are
 dropped; every pixel goes to the kept region with the highest score * mask probability; a region
 keeps its pixels only where its own probability is >= 0.5 and only if they are at least
-`overlap_threshold` of its full mask (else it is mostly covered by others and dropped); regions
-of one stuff class merge into one segment. Ids: a thing segment is region index + 1, so one id
+`overlap_threshold` of its full mask (else it is mostly covered by others and dropped) and at
+least `min_pixels` (a map's fragments: a region that wins a few pixels at an object's edge in
+every view); regions of one stuff class merge into one segment. Ids: a thing segment is region index + 1, so one id
 is one 3D region in every view; a stuff segment is `stuff_id(category)`, also the same in every
 view.
 """
@@ -30,9 +31,11 @@ def panoptic_inference(
     confidence_threshold: float = 0.5,
     overlap_threshold: float = 0.8,
     valid: torch.Tensor | None = None,
+    min_pixels: int = 0,
 ):
     """mask_logits (P,N); class_logits (N,K+1); class_ids[k] the category id of class index k;
-    isthing[k]; valid (P,) bool pixels that may be labelled (e.g. rendered silhouette > 0.5).
+    isthing[k]; valid (P,) bool pixels that may be labelled (e.g. rendered silhouette > 0.5);
+    min_pixels: the fewest pixels a region keeps.
     Returns ids (P,) int32 (0 = void) and {id: Segment}."""
     p_count, n = mask_logits.shape
     k = class_logits.shape[1] - 1
@@ -54,7 +57,7 @@ def panoptic_inference(
             full = probs[:, j] >= 0.5
             mine = (owner == j) & full
             full_area, area = int(full.sum()), int(mine.sum())
-            if area == 0 or area < overlap_threshold * full_area:
+            if area == 0 or area < overlap_threshold * full_area or area < min_pixels:
                 continue
             sid = region + 1 if isthing[cls] else stuff_id(n, cls)
             ids[mine.cpu().numpy()] = sid

@@ -311,6 +311,7 @@ class PanopticLifter:
                 pc.confidence_threshold,
                 pc.overlap_threshold,
                 valid,
+                round(pc.min_area * h * w),
             )
         return ids.reshape(h, w), segments
 
