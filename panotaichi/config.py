@@ -149,7 +149,7 @@ class STLConfig:
     soft: bool = False  # targets weighted by the voxel's vote share (Eq. 12's mean) instead of 0/1
     claim_same_kind: bool = True  # a segment's overlap counts only tracks of its kind (thing / stuff)
     stuff_class_match: bool = True  # with claim_same_kind: a stuff segment's only tracks of its class
-    keep_segments: bool = True  # a segment keeps its pixels unless most are outvoted (False: Eq. 12 per pixel)
+    keep_segments: bool = False  # a segment keeps its pixels unless most are outvoted (False: Eq. 12 per pixel)
 
 
 @dataclass(frozen=True)

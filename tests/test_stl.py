@@ -158,7 +158,7 @@ def _world_columns(shift_px: int) -> np.ndarray:
 def test_stl_makes_inconsistent_views_agree(persistent):
     # world: columns < 30 are a chair, >= 30 a table. Each view numbers them differently, one view
     # calls the chair a sofa, one view misses part of the table (void) and one bleeds the chair
-    # into the table. Every pixel takes its voxel's majority (Eq. 12, keep_segments off).
+    # into the table.
     views = []
     for t, (shift, chair_id, table_id, chair_cls) in enumerate([(0, 3, 9, 6), (4, 12, 2, 7), (8, 5, 6, 6)]):
         wc = _world_columns(shift)
@@ -168,8 +168,7 @@ def test_stl_makes_inconsistent_views_agree(persistent):
         if t == 2:
             ids[:10, (wc >= 30) & (wc < 32)] = chair_id  # bleeding
         views.append(_plane_view(shift, ids, {chair_id: chair_cls, table_id: 5}, t))
-    cfg = STLConfig(voxel_size=0.05, persistent=persistent, min_pixels=5, keep_segments=False)
-    stl = SpatialTemporalLifting(cfg, CATS)
+    stl = SpatialTemporalLifting(STLConfig(voxel_size=0.05, persistent=persistent, min_pixels=5), CATS)
     res = stl(views)
     for lab, (frame, _) in zip(res.labels, views):
         wc = _world_columns(int(round(frame.pose_gt[0, 3] * 20)))

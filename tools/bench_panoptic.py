@@ -12,7 +12,7 @@ the defaults:
     stuff_class  a stuff segment joins its class's one track, not the track of its voxels
     no_anchor    every view's regions matched afresh (no STL track bound to a region)
     no_split     a thing track that one view merged stays merged
-    no_keep      every pixel takes its voxel's majority track, not only those of outvoted segments
+    keep         a segment keeps its pixels unless most are outvoted (STL relabels every pixel)
     no_replay    lifting trains on the window only (no keyframes from STL's memory of elsewhere)
     soft         targets weighted by the voxel vote share (Eq. 12's mean)
     conf08       inference keeps regions above confidence 0.8 (MaskFormer's) instead of 0.5
@@ -54,7 +54,7 @@ VARIANTS: dict[str, dict] = {
     "stuff_class": {"stl": {"stuff_by_class": True}},
     "no_anchor": {"panoptic": {"anchor_tracks": False}},
     "no_split": {"stl": {"split_merged": False}},
-    "no_keep": {"stl": {"keep_segments": False}},
+    "keep": {"stl": {"keep_segments": True}},
     "no_replay": {"panoptic": {"replay_views": 0}},
     "soft": {"stl": {"soft": True}},
     "conf08": {"panoptic": {"confidence_threshold": 0.8}},

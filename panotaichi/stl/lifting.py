@@ -32,13 +32,14 @@ is off by default: a view that gives a whole stuff segment the wrong class then 
 wrong track everywhere, and the map came out worse with it (docs/PANOPTIC.md).
 
 Then every voxel votes and each pixel takes its voxel's winner; void pixels with depth take it
-too, so labels seen in one view fill holes of another. With `keep_segments` a labelled pixel
-takes it only where its segment is outvoted (its track has fewer votes than the winner) in more
-than half of the segment's pixels: a segment that other views contradict, a hallucinated or
-misclassified one, is relabelled; one that only its boundary voxels contradict keeps its shape.
-A 5 cm voxel that holds the edges of two objects gets a vote for each from every view that sees
-both, and the tie went to one of them for all its pixels: per pixel, STL's labels scored below
-the pseudo-labels they came from (docs/PANOPTIC.md). A view casts one vote per track it shows
+too, so labels seen in one view fill holes of another. With `keep_segments` (off by default) a
+labelled pixel takes it only where its segment is outvoted (its track has fewer votes than the
+winner) in more than half of the segment's pixels: a segment that other views contradict, a
+hallucinated or misclassified one, is relabelled; one that only its boundary voxels contradict
+keeps its shape. A 5 cm voxel that holds the edges of two objects gets a vote for each from every
+view that sees both, and the tie goes to one of them for all its pixels: per pixel, STL's labels
+scored below the pseudo-labels they came from, but the map trained on the kept segments lost its
+floor on a small scene (docs/PANOPTIC.md). A view casts one vote per track it shows
 in a voxel, not one per pixel: a close view puts many pixels into a voxel that a far view hits
 with a few, and would otherwise outvote every other view there (ties go to the track with more
 pixels). All in Taichi (`VoteTable`): a hash table of (voxel, track, view) triples dedupes the
