@@ -12,7 +12,7 @@ the defaults:
     stuff_class  a stuff segment joins its class's one track, not the track of its voxels
     no_anchor    every view's regions matched afresh (no STL track bound to a region)
     no_split     a thing track that one view merged stays merged
-    keep         a segment keeps its pixels unless most are outvoted (STL relabels every pixel)
+    keep         a segment keeps its pixels unless most of them are outvoted in their voxels
     no_replay    lifting trains on the window only (no keyframes from STL's memory of elsewhere)
     soft         targets weighted by the voxel vote share (Eq. 12's mean)
     conf08       inference keeps regions above confidence 0.8 (MaskFormer's) instead of 0.5
