@@ -109,6 +109,7 @@ class PanopticConfig:
     confidence_threshold: float = 0.5
     overlap_threshold: float = 0.8
     min_area: float = 0.001  # at inference, regions holding less of the image are void
+    stuff_radius: int = 4  # at inference, stuff masks averaged over (2r+1)^2 pixels (0: off)
     iterations: int = 30  # per lifting call after the warm-up
     no_object_weight: float = 0.1  # CE weight of the no-object class (MaskFormer's eos_coef)
     sample_pixels: int = 4096  # labelled pixels drawn per view and iteration (0: all of them, Eq. 13)
@@ -375,7 +376,13 @@ AT_LEAST_ONE = {
     "segment.image_size",
     "record.renders_every",
 }
-FRACTIONS = {"segment.confidence", "segment.iou", "panoptic.confidence_threshold", "map.init_opacity"}
+FRACTIONS = {
+    "segment.confidence",
+    "segment.iou",
+    "panoptic.confidence_threshold",
+    "panoptic.min_area",
+    "map.init_opacity",
+}
 POSITIVE_FRACTIONS = {"panoptic.sample_tiles"}
 CHOICES = {
     "tracking.init": ("velocity", "odometry"),

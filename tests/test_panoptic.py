@@ -176,3 +176,25 @@ def test_inference_rules():
     assert (ids[:10] == 0).all() and (ids[10:40] == 1).all()
     ids, segs = panoptic_inference(ml, cl, CLASS_IDS, ISTHING, 0.5, 0.8, min_pixels=25)
     assert (ids[40:80] == 0).all() and set(segs) == {1}  # each wall region holds 20 pixels: too small
+
+
+def test_stuff_masks_are_averaged_before_pixels_are_assigned():
+    # a 12x12 wall (region 0) with a second stuff region (floor, 1) on 6 scattered pixels and a
+    # 2x2 table (region 2): averaged over 3x3 pixels, the speckle goes back to the wall; the
+    # table, a thing, is left as it is
+    h = w = 12
+    ml = torch.full((h * w, 4), -10.0)
+    ml[:, 0] = 2.0
+    speckle = [(1, 1), (3, 8), (5, 4), (8, 2), (9, 9), (10, 5)]
+    for r, c in speckle:
+        ml[r * w + c, 1] = 6.0
+    for r, c in [(6, 6), (6, 7), (7, 6), (7, 7)]:
+        ml[r * w + c, 2] = 10.0
+    cl = _logits_for(4, {0: (0, 1.0), 1: (1, 1.0), 2: (2, 1.0)})
+    ids, segs = panoptic_inference(ml, cl, CLASS_IDS, ISTHING, 0.5, 0.5)
+    assert {segs[int(ids[r * w + c])].category_id for r, c in speckle} == {CLASS_IDS[1]}
+    ids, segs = panoptic_inference(ml, cl, CLASS_IDS, ISTHING, 0.5, 0.5, stuff_radius=1, shape=(h, w))
+    assert {segs[int(ids[r * w + c])].category_id for r, c in speckle} == {CLASS_IDS[0]}
+    table = ids.reshape(h, w)[6:8, 6:8]
+    assert (table == 3).all() and segs[3].category_id == CLASS_IDS[2]
+    assert set(segs) == {3, stuff_id(4, 0)}

@@ -5,7 +5,11 @@ dropped; every pixel goes to the kept region with the highest score * mask proba
 keeps its pixels only where its own probability is >= 0.5 and only if they are at least
 `overlap_threshold` of its full mask (else it is mostly covered by others and dropped) and at
 least `min_pixels` (a map's fragments: a region that wins a few pixels at an object's edge in
-every view); regions of one stuff class merge into one segment. Ids: a thing segment is region index + 1, so one id
+every view); regions of one stuff class merge into one segment. With `stuff_radius` r, the mask
+probabilities of stuff regions are first averaged over (2r+1)^2 pixels: where the blend of two
+surfaces' embeddings falls in a third stuff region's part of the embedding space, the map
+renders that region in scattered pixels over the whole surface (docs/PANOPTIC.md), and a thing's
+small parts would not survive the same averaging. Ids: a thing segment is region index + 1, so one id
 is one 3D region in every view; a stuff segment is `stuff_id(category)`, also the same in every
 view.
 """
@@ -14,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from panotaichi.types import Segment
 
@@ -32,10 +37,13 @@ def panoptic_inference(
     overlap_threshold: float = 0.8,
     valid: torch.Tensor | None = None,
     min_pixels: int = 0,
+    stuff_radius: int = 0,
+    shape: tuple[int, int] | None = None,
 ):
     """mask_logits (P,N); class_logits (N,K+1); class_ids[k] the category id of class index k;
     isthing[k]; valid (P,) bool pixels that may be labelled (e.g. rendered silhouette > 0.5);
-    min_pixels: the fewest pixels a region keeps.
+    min_pixels: the fewest pixels a region keeps; shape (H,W) of the P = H*W pixels, needed with
+    stuff_radius > 0.
     Returns ids (P,) int32 (0 = void) and {id: Segment}."""
     p_count, n = mask_logits.shape
     k = class_logits.shape[1] - 1
@@ -48,6 +56,8 @@ def panoptic_inference(
             return ids, segments
         kept = torch.nonzero(keep).flatten()
         probs = torch.sigmoid(mask_logits[:, kept])  # (P,N')
+        if stuff_radius > 0:
+            _average_stuff(probs, [not isthing[int(labels[r])] for r in kept.tolist()], stuff_radius, shape)
         if valid is not None:
             probs = probs * valid[:, None].to(probs.dtype)
         owner = (scores[kept][None, :] * probs).argmax(1)  # (P,)
@@ -69,3 +79,16 @@ def panoptic_inference(
             segments[sid] = Segment(sid, class_ids[cls], False, score)
         present = set(np.unique(ids).tolist())
         return ids, {i: s for i, s in segments.items() if i in present}
+
+
+def _average_stuff(probs: torch.Tensor, stuff: list[bool], radius: int, shape: tuple[int, int]) -> None:
+    """probs (H*W,N') mask probabilities, in place: the stuff columns averaged over a square window
+    of side 2 * radius + 1 (at the image's edges, over the part inside it)."""
+    cols = torch.tensor(stuff, dtype=torch.bool, device=probs.device)
+    if not bool(cols.any()):
+        return
+    h, w = shape
+    side = 2 * radius + 1
+    planes = probs[:, cols].T.reshape(1, -1, h, w)
+    planes = F.avg_pool2d(planes, side, stride=1, padding=radius, count_include_pad=False)
+    probs[:, cols] = planes.reshape(-1, h * w).T

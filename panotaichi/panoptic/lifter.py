@@ -312,6 +312,8 @@ class PanopticLifter:
                 pc.overlap_threshold,
                 valid,
                 round(pc.min_area * h * w),
+                pc.stuff_radius,
+                (h, w),
             )
         return ids.reshape(h, w), segments
 
