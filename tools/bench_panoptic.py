@@ -16,6 +16,8 @@ the defaults:
     no_replay    lifting trains on the window only (no keyframes from STL's memory of elsewhere)
     soft         targets weighted by the voxel vote share (Eq. 12's mean)
     conf08       inference keeps regions above confidence 0.8 (MaskFormer's) instead of 0.5
+    any_area     inference keeps regions however few pixels they hold
+    no_average   inference takes stuff masks per pixel, not averaged over 9x9 pixels
     nostl        the raw per-frame pseudo-labels, no STL
     geometry     --no-panoptic (tracking and lifting time without the semantic layer)
 
@@ -58,6 +60,8 @@ VARIANTS: dict[str, dict] = {
     "no_replay": {"panoptic": {"replay_views": 0}},
     "soft": {"stl": {"soft": True}},
     "conf08": {"panoptic": {"confidence_threshold": 0.8}},
+    "any_area": {"panoptic": {"min_area": 0.0}},
+    "no_average": {"panoptic": {"stuff_radius": 0}},
     "nostl": {"stl": {"enabled": False}},
     "geometry": {"panoptic": {"enabled": False}},
 }
