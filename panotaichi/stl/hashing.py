@@ -251,8 +251,7 @@ def voxel_keys(depth: torch.Tensor, c2w: torch.Tensor, K, voxel_size: float) -> 
 
 class Winners(NamedTuple):
     label: torch.Tensor  # (V,) int64 winning label per voxel, -1 where no votes
-    share: torch.Tensor  # (V,) float32 votes / total (0 where none)
-    votes: torch.Tensor  # (V,) int32 the winner's votes
+    share: torch.Tensor  # (V,) float32 the winner's votes / all votes there (0 where none)
     total: torch.Tensor  # (V,) int32 all votes in the voxel
 
 
@@ -318,16 +317,19 @@ class VoteTable:
             counts.index_add_(0, dst, counts[src])
             counts[src] = 0
 
-    def winners(self, n_voxels: int) -> "Winners":
-        """Each voxel's winning label, its votes and all votes there (see `Winners`)."""
+    def winners(self, n_voxels: int) -> Winners:
+        """Each voxel's winning label, its share of the votes and all votes there."""
         best = torch.full((n_voxels,), -1, dtype=torch.int64, device=self.device)
         total = torch.zeros(n_voxels, dtype=torch.int32, device=self.device)
         backend.launch(_best_label, self.pairs.table, self.votes, self.pixels, best, total)
         has = best >= 0
         label = torch.where(has, best & _MAX_LABEL, torch.full_like(best, -1))
-        votes = self.support(torch.arange(n_voxels, device=self.device), label)  # not saturated as in best
-        share = votes.to(torch.float32) / total.clamp(min=1).to(torch.float32)
-        return Winners(label, share, votes, total)
+        share = torch.where(
+            has,
+            (best >> 47).to(torch.float32) / total.clamp(min=1).to(torch.float32),
+            torch.zeros(n_voxels, device=self.device),
+        )
+        return Winners(label, share, total)
 
     def support(self, slots: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
         """(M,) int32 votes for label `labels[i]` in voxel `slots[i]` (0 where none or -1)."""

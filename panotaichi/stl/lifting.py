@@ -182,23 +182,29 @@ class SpatialTemporalLifting:
             self.votes.add(slots_t[pick], torch.from_numpy(tracks.reshape(-1)).to(self.device)[pick], views[pick])
         won = self.votes.winners(self.table.capacity)
         kernel_s += time.perf_counter() - tk
-        winner, best_votes, total = won.label.cpu().numpy(), won.votes.cpu().numpy(), won.total.cpu().numpy()
+        winner, share = won.label.cpu().numpy(), won.share.cpu().numpy()
+        total = won.total.cpu().numpy() if cfg.keep_segments else None
         seen = winner >= 0
         self.memory[seen] = winner[seen]
 
         labels, confidence = [], []
         for t in range(len(frames)):
-            s, s_t = slots[t], slots_t[t * h * w : (t + 1) * h * w]
+            s = slots[t]
             at = np.maximum(s, 0)
             refined = tracks[t].copy()
             vox_label = np.where(s >= 0, winner[at], -1)
             take = (vox_label >= 0) & ((refined >= 0) | cfg.fill_void)
+            conf = np.zeros(s.shape, np.float32)
             if cfg.keep_segments:
-                take &= ~self._kept(refined, s, self._support(s_t, refined), best_votes[at])
+                s_t = slots_t[t * h * w : (t + 1) * h * w]
+                own_votes = self._support(s_t, refined)
+                kept = self._kept(refined, s, own_votes, self._support(s_t, vox_label))
+                take &= ~kept
+                conf[kept] = own_votes[kept] / np.maximum(total[at[kept]], 1)
             refined[take] = vox_label[take]
-            conf = self._support(s_t, refined) / np.maximum(total[at], 1)
+            conf[take] = share[at[take]]
             labels.append(self._to_labels(refined.reshape(h, w)))
-            confidence.append(conf.astype(np.float32).reshape(h, w))
+            confidence.append(conf.reshape(h, w))
         return LiftResult(labels, confidence, time.perf_counter() - start, kernel_s, int((keys != EMPTY).sum()))
 
     def _support(self, slots_t: torch.Tensor, tracks: np.ndarray) -> np.ndarray:
