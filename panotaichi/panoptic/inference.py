@@ -46,6 +46,8 @@ def panoptic_inference(
     stuff_radius > 0.
     Returns ids (P,) int32 (0 = void) and {id: Segment}."""
     p_count, n = mask_logits.shape
+    if stuff_radius > 0 and (shape is None or shape[0] * shape[1] != p_count):
+        raise ValueError(f"stuff_radius needs the image shape of the {p_count} pixels, got {shape}")
     k = class_logits.shape[1] - 1
     with torch.no_grad():
         scores, labels = class_logits.softmax(-1).max(-1)
