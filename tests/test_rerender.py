@@ -1,0 +1,60 @@
+"""tools/rerender_panoptic.py: a finished run's checkpoint rendered again gives the run's own
+panoptic scores with its own settings, and other scores with other inference settings."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+from panotaichi.config import Config, SynthConfig, apply_overrides
+from panotaichi.eval.report import evaluate_run
+from panotaichi.pipeline.run import run
+from panotaichi.synth.generate import synth_scene
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _tool():
+    spec = importlib.util.spec_from_file_location("rerender_panoptic", ROOT / "tools" / "rerender_panoptic.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    scene = synth_scene(tmp_path_factory.mktemp("scene"), SynthConfig(seed=0, frames=6, size="64x48"), progress=False)
+    cfg = apply_overrides(
+        Config(),
+        {
+            "tracking": {"use_gt_poses": True},
+            "mapping": {"iterations": 10},
+            "panoptic": {"warmup_iterations": 60, "iterations": 10, "num_regions": 32},
+            "pipeline": {"sequential": True},
+        },
+    )
+    run_dir = tmp_path_factory.mktemp("run") / "r"
+    run(scene, cfg, run_dir, progress=False)
+    return scene, run_dir
+
+
+def test_rerender_with_the_runs_settings_scores_as_the_run(finished_run, tmp_path):
+    scene, run_dir = finished_run
+    tool = _tool()
+    again = tool.rerender(run_dir, scene, tmp_path / "a", every=2)
+    own = evaluate_run(
+        run_dir, scene, cfg_eval=apply_overrides(Config(), {"eval": {"eval_every": 2}}).eval, progress=False
+    )
+    assert again["frames"] == 3 and own["pq"] > 0
+    for key in ("pq", "pq_th", "pq_st", "miou", "pq_scene"):
+        assert again[key] == pytest.approx(own[key], abs=1e-9), key
+
+
+def test_rerender_applies_inference_overrides(finished_run, tmp_path):
+    scene, run_dir = finished_run
+    tool = _tool()
+    # every region under the whole image is dropped: nothing is left to score as a true positive
+    void = tool.rerender(run_dir, scene, tmp_path / "v", every=2, sets=["panoptic.min_area=1.0"])
+    assert void["pq"] == 0.0
+    with pytest.raises(Exception, match="unknown option"):
+        tool.rerender(run_dir, scene, tmp_path / "x", every=2, sets=["panoptic.no_such=1"])
