@@ -34,6 +34,7 @@ from panotaichi.map.gaussians import GaussianMap
 from panotaichi.panoptic.head import PanopticHead
 from panotaichi.panoptic.inference import panoptic_inference
 from panotaichi.panoptic.matching import Anchors, LossWeights, MatchedLoss, matched_loss
+from panotaichi.panoptic.sampling import mixed_pick, mixed_tile_weights, tile_weights
 from panotaichi.slam.pose import world_to_camera
 from panotaichi.map.render import render_snapshot
 from panotaichi.stl import SpatialTemporalLifting
@@ -59,6 +60,7 @@ class _Target(NamedTuple):
     classes: torch.Tensor  # (G,) class index
     tile: torch.Tensor  # (L,) flat index of each pixel's render tile
     occupied: torch.Tensor  # (M,) the tiles holding labelled pixels
+    tile_weight: torch.Tensor  # (M,) their segment-balanced weights (sampling.tile_weights)
     weight: torch.Tensor | None  # (L,) soft target value of each pixel's segment (None: 1)
     tracks: np.ndarray  # (G,) segment id of each target (an STL track + 1 with persistent STL)
     frame: int  # index of the frame the labels are of
@@ -118,13 +120,16 @@ class PanopticLifter:
         w = labels.ids.shape[1]
         tile = (pixels // w) // TILE * -(-w // TILE) + (pixels % w) // TILE
         dev = self.device
+        segment = torch.from_numpy(remap[seg[pixels]]).to(dev)
+        tile_t, occupied = torch.from_numpy(tile).to(dev), torch.from_numpy(np.unique(tile)).to(dev)
         return _Target(
             np.asarray(pose, np.float64),
             torch.from_numpy(pixels).to(dev),
-            torch.from_numpy(remap[seg[pixels]]).to(dev),
+            segment,
             torch.tensor(np.array(classes)[kept], dtype=torch.long, device=dev),
-            torch.from_numpy(tile).to(dev),
-            torch.from_numpy(np.unique(tile)).to(dev),
+            tile_t,
+            occupied,
+            tile_weights(tile_t, segment, occupied, len(kept)),
             None if confidence is None else torch.from_numpy(confidence.reshape(-1)[pixels].astype(np.float32)).to(dev),
             order_a[kept],
             int(frame),
@@ -162,21 +167,33 @@ class PanopticLifter:
     def _sample(self, tgt: _Target) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(indices into tgt.pixels of the pixels a step scores, the tile mask to render or None).
 
-        With sample_tiles < 1 the pixels are drawn from a random share of the labelled tiles and
-        only those tiles are rendered: the render is most of a step's cost."""
+        With sample_tiles < 1 the pixels are drawn from a share of the labelled tiles and only
+        those tiles are rendered: the render is most of a step's cost. `balance` of the tiles
+        and pixels are drawn so that every target segment is about equally present (sampling.py)."""
         pc = self.cfg.panoptic
         if pc.sample_pixels == 0:  # every labelled pixel, the whole view
             return torch.arange(len(tgt.pixels), device=self.device), None
         if pc.sample_tiles >= 1.0:
-            return torch.randperm(len(tgt.pixels), generator=self.gen)[: pc.sample_pixels].to(self.device), None
+            return self._pick(tgt.segment, pc.sample_pixels), None
         m = len(tgt.occupied)
-        chosen = tgt.occupied[torch.randperm(m, generator=self.gen)[: max(1, math.ceil(pc.sample_tiles * m))]]
+        k = max(1, math.ceil(pc.sample_tiles * m))
+        if pc.balance > 0:
+            weight = mixed_tile_weights(tgt.tile_weight, len(tgt.classes), pc.balance)
+            drawn = torch.multinomial(weight.cpu(), k, replacement=False, generator=self.gen)
+        else:
+            drawn = torch.randperm(m, generator=self.gen)[:k]
+        chosen = tgt.occupied[drawn.to(self.device)]
         w, h = self.intrinsics.width, self.intrinsics.height
         mask = torch.zeros(-(-h // TILE), -(-w // TILE), dtype=torch.bool, device=self.device)
         mask.view(-1)[chosen] = True
         cand = mask.view(-1)[tgt.tile].nonzero()[:, 0]
-        pick = cand[torch.randperm(len(cand), generator=self.gen)[: pc.sample_pixels].to(self.device)]
-        return pick, mask
+        return cand[self._pick(tgt.segment[cand], pc.sample_pixels)], mask
+
+    def _pick(self, segment: torch.Tensor, n: int) -> torch.Tensor:
+        """Indices into segment (C,) of the at most n candidate pixels a step scores."""
+        if self.cfg.panoptic.balance > 0:
+            return mixed_pick(segment, n, self.cfg.panoptic.balance, self.gen)
+        return torch.randperm(len(segment), generator=self.gen)[:n].to(self.device)
 
     def _recalled(self, frame: Frame, pose: np.ndarray) -> _Target | None:
         """The target of a replayed keyframe: STL's memory of it, or its pseudo-labels without one."""
