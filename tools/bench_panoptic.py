@@ -18,6 +18,7 @@ the defaults:
     conf08       inference keeps regions above confidence 0.8 (MaskFormer's) instead of 0.5
     any_area     inference keeps regions however few pixels they hold
     no_average   inference takes stuff masks per pixel, not averaged over 9x9 pixels
+    uniform      every pixel a lifting step scores drawn uniformly, none by segment
     nostl        the raw per-frame pseudo-labels, no STL
     geometry     --no-panoptic (tracking and lifting time without the semantic layer)
 
@@ -62,6 +63,7 @@ VARIANTS: dict[str, dict] = {
     "conf08": {"panoptic": {"confidence_threshold": 0.8}},
     "any_area": {"panoptic": {"min_area": 0.0}},
     "no_average": {"panoptic": {"stuff_radius": 0}},
+    "uniform": {"panoptic": {"balance": 0.0}},
     "nostl": {"stl": {"enabled": False}},
     "geometry": {"panoptic": {"enabled": False}},
 }
