@@ -118,7 +118,7 @@ class PanopticConfig:
     anchor_after: int = 3  # frames a track is matched in before it is bound
     views_per_step: int = 1  # of the T views, scored per iteration, taken in turn (0: all T, Eq. 13)
     sample_tiles: float = 1.0  # share of a view's labelled tiles rendered per iteration (1: all)
-    balance: float = 0.5  # share of the tiles and pixels drawn so that each target segment is equally present
+    balance: float = 0.5  # share of the tiles and pixels drawn by sqrt(segment area) rather than area
     min_target_pixels: int = 16  # smaller target segments are ignored
     lr_sem_radius: float = 1e-3
     lr_sem_opacity: float = 5e-2

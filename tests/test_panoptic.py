@@ -200,35 +200,26 @@ def test_stuff_masks_are_averaged_before_pixels_are_assigned():
     assert set(segs) == {3, stuff_id(4, 0)}
 
 
-def test_balanced_sampling_shares_pixels_and_tiles_equally_among_segments():
-    from panotaichi.panoptic.sampling import balanced_pick, quota, tile_weights
+def test_balanced_sampling_draws_segments_by_the_square_root_of_their_area():
+    from panotaichi.panoptic.sampling import balanced_pick, mixed_pick, mixed_tile_weights, tile_weights
 
-    assert quota([5, 100, 100], 65) == 30  # 5 + 30 + 30
-    assert quota([5, 10], 100) == 10 and quota([], 10) == 0
     gen = torch.Generator().manual_seed(0)
-    segment = torch.cat([torch.zeros(5000, dtype=torch.long), torch.ones(300, dtype=torch.long), torch.full((40,), 2)])
+    segment = torch.cat([torch.zeros(5000, dtype=torch.long), torch.ones(320, dtype=torch.long), torch.full((40,), 2)])
     pick = balanced_pick(segment, 600, gen)
     counts = torch.bincount(segment[pick], minlength=3).tolist()
-    assert counts == [280, 280, 40] and len(set(pick.tolist())) == len(pick)
+    assert len(pick) == 600 and len(set(pick.tolist())) == 600
+    # shares ~ sqrt(5000) : sqrt(320) : sqrt(40) = 70.7 : 17.9 : 6.3, the last capped at its 40 pixels;
     # uniform draws would give the 40-pixel segment about 4 of 600
+    assert counts[2] == 40 and abs(counts[0] / counts[1] - (5000 / 320) ** 0.5) < 0.05
     assert len(balanced_pick(segment[:100], 600, gen)) == 100
-    # tiles 0-3 hold segment 0 (1000 pixels each), tile 4 segment 1 (10 pixels): each segment weighs 1
-    tile = torch.cat([torch.arange(4).repeat_interleave(1000), torch.full((10,), 4)])
-    seg = torch.cat([torch.zeros(4000, dtype=torch.long), torch.ones(10, dtype=torch.long)])
+    # half by segment, half uniformly from what that left
+    pick = mixed_pick(segment, 600, 0.5, gen)
+    counts = torch.bincount(segment[pick], minlength=3).tolist()
+    assert len(set(pick.tolist())) == 600 and counts[2] >= 40 * 300 / 600 and counts[0] > counts[1] > counts[2]
+    # tiles 0-3 hold segment 0 (400 pixels each), tile 4 segment 1 (100 pixels): weights sqrt(1600) : sqrt(100)
+    tile = torch.cat([torch.arange(4).repeat_interleave(400), torch.full((100,), 4)])
+    seg = torch.cat([torch.zeros(1600, dtype=torch.long), torch.ones(100, dtype=torch.long)])
     w = tile_weights(tile, seg, torch.arange(5), 2)
-    assert torch.allclose(w, torch.tensor([0.25, 0.25, 0.25, 0.25, 1.0]))
-
-
-def test_mixed_sampling_draws_its_share_by_segment_and_the_rest_uniformly():
-    from panotaichi.panoptic.sampling import mixed_pick, mixed_tile_weights
-
-    gen = torch.Generator().manual_seed(1)
-    segment = torch.cat([torch.zeros(9000, dtype=torch.long), torch.full((100,), 1)])
-    pick = mixed_pick(segment, 1000, 0.5, gen)
-    counts = torch.bincount(segment[pick], minlength=2).tolist()
-    assert len(pick) == 1000 and len(set(pick.tolist())) == 1000
-    # 500 balanced: 400 + 100 (all of segment 1); 500 uniform from the 8600 left of segment 0
-    assert counts == [900, 100]
-    w = mixed_tile_weights(torch.tensor([0.25, 0.25, 0.25, 0.25, 1.0]), 2, 0.5)
-    assert torch.allclose(w, torch.tensor([0.1625, 0.1625, 0.1625, 0.1625, 0.35]))
-    assert torch.isclose(w.sum(), torch.tensor(1.0))
+    assert torch.allclose(w, torch.tensor([10.0, 10.0, 10.0, 10.0, 10.0]))
+    mixed = mixed_tile_weights(torch.tensor([5.0, 5.0, 5.0, 5.0, 20.0]), 0.5)  # 0.1 uniform + 0.5 * w / 40
+    assert torch.allclose(mixed, torch.tensor([0.1625, 0.1625, 0.1625, 0.1625, 0.35]))

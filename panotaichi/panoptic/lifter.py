@@ -169,7 +169,7 @@ class PanopticLifter:
 
         With sample_tiles < 1 the pixels are drawn from a share of the labelled tiles and only
         those tiles are rendered: the render is most of a step's cost. `balance` of the tiles
-        and pixels are drawn so that every target segment is about equally present (sampling.py)."""
+        and pixels are drawn with small target segments drawn up (sampling.py)."""
         pc = self.cfg.panoptic
         if pc.sample_pixels == 0:  # every labelled pixel, the whole view
             return torch.arange(len(tgt.pixels), device=self.device), None
@@ -178,7 +178,7 @@ class PanopticLifter:
         m = len(tgt.occupied)
         k = max(1, math.ceil(pc.sample_tiles * m))
         if pc.balance > 0:
-            weight = mixed_tile_weights(tgt.tile_weight, len(tgt.classes), pc.balance)
+            weight = mixed_tile_weights(tgt.tile_weight, pc.balance)
             drawn = torch.multinomial(weight.cpu(), k, replacement=False, generator=self.gen)
         else:
             drawn = torch.randperm(m, generator=self.gen)[:k]
