@@ -2,13 +2,14 @@
 panoptic scores with its own settings, and other scores with other inference settings."""
 
 import importlib.util
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 from panotaichi.config import Config, SynthConfig, apply_overrides
 from panotaichi.eval.report import evaluate_run
-from panotaichi.pipeline.run import run
 from panotaichi.synth.generate import synth_scene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -24,17 +25,12 @@ def _tool():
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory):
     scene = synth_scene(tmp_path_factory.mktemp("scene"), SynthConfig(seed=0, frames=6, size="64x48"), progress=False)
-    cfg = apply_overrides(
-        Config(),
-        {
-            "tracking": {"use_gt_poses": True},
-            "mapping": {"iterations": 10},
-            "panoptic": {"warmup_iterations": 60, "iterations": 10, "num_regions": 32},
-            "pipeline": {"sequential": True},
-        },
-    )
     run_dir = tmp_path_factory.mktemp("run") / "r"
-    run(scene, cfg, run_dir, progress=False)
+    sets = ["mapping.iterations=10", "panoptic.warmup_iterations=60", "panoptic.iterations=10"]
+    sets += ["panoptic.num_regions=32", "pipeline.sequential=true", "tracking.use_gt_poses=true"]
+    cmd = [sys.executable, "-m", "panotaichi", "stream", str(scene), "--out", str(run_dir), "--no-progress"]
+    cmd += ["--budget", "paper"] + [a for s in sets for a in ("--set", s)]
+    subprocess.run(cmd, check=True, capture_output=True)  # its own process: no run's threads left in this one
     return scene, run_dir
 
 
