@@ -21,6 +21,7 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 
 from panotaichi import backend  # noqa: E402
 from panotaichi.config import apply_overrides, load_config, parse_set  # noqa: E402
+from panotaichi.errors import UserError  # noqa: E402
 from panotaichi.eval.report import evaluate_run, format_table  # noqa: E402
 from panotaichi.io import open_scene  # noqa: E402
 from panotaichi.io.labels import PanopticWriter  # noqa: E402
@@ -64,7 +65,10 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], help="config override SECTION.FIELD=VALUE")
     args = ap.parse_args(argv)
     backend.init(arch="cpu")
-    scores = rerender(args.run, args.scene, args.out, args.eval_every, args.set, args.per_class)
+    try:
+        scores = rerender(args.run, args.scene, args.out, args.eval_every, args.set, args.per_class)
+    except UserError as e:  # no checkpoint, a bad --set, a scene that does not open: one line
+        raise SystemExit(f"error: {e}") from None
     print(format_table(scores))
     return 0
 
