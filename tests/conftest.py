@@ -44,3 +44,16 @@ def require_shared(*parts: str) -> Path:
     if not p.exists():
         pytest.skip(f"shared data not present: {p}")
     return p
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """A test that left one of rerun's file sinks stuck (a full disk, in process) would hang the
+    interpreter's exit in rerun's handlers: fail the session at once, naming the cause."""
+    import sys
+
+    recorder = sys.modules.get("panotaichi.record.rerun_recorder")
+    if recorder is not None and recorder.STUCK.is_set():
+        print("\nerror: a test left a rerun file sink stuck in this process; run it in a subprocess", file=sys.stderr)
+        sys.stderr.flush()
+        sys.stdout.flush()
+        os._exit(1)

@@ -510,25 +510,16 @@ def tiny_disk(tmp_path):
 
 
 @pytest.mark.parametrize("frames", [2, 10])
-def test_full_disk_is_reported_not_hidden(scene, tiny_disk, capsys, frames):
-    """2 frames fill the disk while the run folder is finished, 10 while frames are recorded."""
+def test_full_disk_is_reported_not_hidden(scene, tiny_disk, frames):
+    """2 frames fill the disk while the run folder is finished, 10 while frames are recorded.
+    The command runs in a process of its own, as a user's does: rerun's file sink can hang on
+    the full disk, and the process must still exit (rerun's exit handlers skipped, cli.entry)."""
     run_dir = tiny_disk / "run"
-    rc = main(
-        [
-            "stream",
-            str(scene),
-            "--out",
-            str(run_dir),
-            "--max-frames",
-            str(frames),
-            "--size",
-            "160x120",
-            "--no-panoptic",
-            *FAST,
-        ]
-    )
-    err = capsys.readouterr().err
-    assert rc == 1, err[-2000:]
+    cmd = [sys.executable, "-m", "panotaichi", "stream", str(scene), "--out", str(run_dir)]
+    cmd += ["--max-frames", str(frames), "--size", "160x120", "--no-panoptic", *FAST]
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=600)
+    err = done.stderr
+    assert done.returncode == 1, err[-2000:]
     last = err.strip().splitlines()[-1]
     assert last.startswith("panotaichi stream: error:") and "the disk is full" in last and "--resume" in last
     assert "is complete" not in err
