@@ -1,7 +1,6 @@
-"""tools/rerender_panoptic.py: a finished run's checkpoint rendered again gives the run's own
-panoptic scores with its own settings, and other scores with other inference settings."""
+"""pipeline/rerender.py: a finished run's checkpoint rendered again gives the run's own panoptic
+scores with its own settings, and other scores with other inference settings."""
 
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -9,17 +8,12 @@ from pathlib import Path
 import pytest
 
 from panotaichi.config import Config, SynthConfig, apply_overrides
+from panotaichi.errors import UserError
 from panotaichi.eval.report import evaluate_run
+from panotaichi.pipeline.rerender import rerender
 from panotaichi.synth.generate import synth_scene
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _tool():
-    spec = importlib.util.spec_from_file_location("rerender_panoptic", ROOT / "tools" / "rerender_panoptic.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.fixture(scope="module")
@@ -36,8 +30,7 @@ def finished_run(tmp_path_factory):
 
 def test_rerender_with_the_runs_settings_scores_as_the_run(finished_run, tmp_path):
     scene, run_dir = finished_run
-    tool = _tool()
-    again = tool.rerender(run_dir, scene, tmp_path / "a", every=2)
+    again = rerender(run_dir, scene, tmp_path / "a", every=2)
     own = evaluate_run(
         run_dir, scene, cfg_eval=apply_overrides(Config(), {"eval": {"eval_every": 2}}).eval, progress=False
     )
@@ -48,9 +41,16 @@ def test_rerender_with_the_runs_settings_scores_as_the_run(finished_run, tmp_pat
 
 def test_rerender_applies_inference_overrides(finished_run, tmp_path):
     scene, run_dir = finished_run
-    tool = _tool()
     # every region under the whole image is dropped: nothing is left to score as a true positive
-    void = tool.rerender(run_dir, scene, tmp_path / "v", every=2, sets=["panoptic.min_area=1.0"])
+    void = rerender(run_dir, scene, tmp_path / "v", every=2, sets=["panoptic.min_area=1.0"])
     assert void["pq"] == 0.0
-    with pytest.raises(Exception, match="unknown option"):
-        tool.rerender(run_dir, scene, tmp_path / "x", every=2, sets=["panoptic.no_such=1"])
+    with pytest.raises(UserError, match="unknown option"):
+        rerender(run_dir, scene, tmp_path / "x", every=2, sets=["panoptic.no_such=1"])
+
+
+def test_the_command_line_says_what_is_missing_in_one_line(finished_run, tmp_path):
+    scene, _ = finished_run
+    cmd = [sys.executable, str(ROOT / "tools" / "rerender_panoptic.py"), str(tmp_path / "nowhere"), str(scene)]
+    done = subprocess.run(cmd + ["--out", str(tmp_path / "o")], capture_output=True, text=True)
+    assert done.returncode == 1
+    assert done.stderr.strip().startswith("error:") and len(done.stderr.strip().splitlines()) == 1

@@ -15,12 +15,16 @@ the defaults:
     keep         a segment keeps its pixels unless most of them are outvoted in their voxels
     no_replay    lifting trains on the window only (no keyframes from STL's memory of elsewhere)
     soft         targets weighted by the voxel vote share (Eq. 12's mean)
-    conf08       inference keeps regions above confidence 0.8 (MaskFormer's) instead of 0.5
-    any_area     inference keeps regions however few pixels they hold
-    no_average   inference takes stuff masks per pixel, not averaged over 9x9 pixels
     uniform      every pixel a lifting step scores drawn uniformly, none by segment
     nostl        the raw per-frame pseudo-labels, no STL
     geometry     --no-panoptic (tracking and lifting time without the semantic layer)
+
+and three inference variants, scored on the default run's own map rendered again with one
+inference setting changed (`pipeline/rerender.py`: no second training, so no training noise):
+
+    conf08       regions kept above confidence 0.8 (MaskFormer's) instead of 0.5
+    any_area     regions kept however few pixels they hold
+    no_average   stuff masks taken per pixel, not averaged over 9x9 pixels
 
 Results go to OUT/results.json (an interrupted invocation picks up where it stopped) and one
 markdown table per noise level, means over the seeds, on stdout. On two cores a 300-frame run
@@ -48,6 +52,7 @@ from panotaichi.errors import UserError  # noqa: E402
 from panotaichi.eval.report import evaluate_labels, evaluate_run  # noqa: E402
 from panotaichi.io import detect_layout  # noqa: E402
 from panotaichi.pipeline import run as run_pipeline  # noqa: E402
+from panotaichi.pipeline.rerender import rerender  # noqa: E402
 
 PAPER_TOML = Path(__file__).resolve().parents[1] / "configs" / "paper.toml"
 VARIANTS: dict[str, dict] = {
@@ -60,12 +65,14 @@ VARIANTS: dict[str, dict] = {
     "keep": {"stl": {"keep_segments": True}},
     "no_replay": {"panoptic": {"replay_views": 0}},
     "soft": {"stl": {"soft": True}},
-    "conf08": {"panoptic": {"confidence_threshold": 0.8}},
-    "any_area": {"panoptic": {"min_area": 0.0}},
-    "no_average": {"panoptic": {"stuff_radius": 0}},
     "uniform": {"panoptic": {"balance": 0.0}},
     "nostl": {"stl": {"enabled": False}},
     "geometry": {"panoptic": {"enabled": False}},
+}
+INFERENCE: dict[str, list[str]] = {
+    "conf08": ["panoptic.confidence_threshold=0.8"],
+    "any_area": ["panoptic.min_area=0.0"],
+    "no_average": ["panoptic.stuff_radius=0"],
 }
 COLUMNS = (
     ("PQ", "pq"),
@@ -124,6 +131,11 @@ def _run_variant(scene: Path, variant: str, preset: str, base: dict, budget: str
     return {**scores, "seconds": seconds, "frame_s": seconds / frames, "lifting_s": per_frame.get("lifting")}
 
 
+def _rerender_variant(scene: Path, variant: str, out: Path, every: int) -> dict:
+    default_run = out / f"{scene.name}_default"
+    return rerender(default_run, scene, out / f"{scene.name}_{variant}", every, INFERENCE[variant])
+
+
 def _table(rows: dict[str, list[dict]]) -> str:
     head = "| variant | " + " | ".join(c for c, _ in COLUMNS) + " | runs |"
     lines = [head, "|---" * (len(COLUMNS) + 2) + "|"]
@@ -144,7 +156,7 @@ def main(argv=None) -> int:
     ap.add_argument("--noise", default="0.7,1.0", help="comma list of synthetic label-noise levels")
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--size", default="320x240")
-    ap.add_argument("--variants", default="default,paper", help=f"comma list of {list(VARIANTS)}")
+    ap.add_argument("--variants", default="default,paper", help=f"comma list of {list(VARIANTS) + list(INFERENCE)}")
     ap.add_argument("--sequential", action="store_true", help="run the stages in one thread")
     ap.add_argument("--gt-poses", action="store_true", help="map at the ground-truth poses (no tracking)")
     ap.add_argument("--budget", default="auto", choices=("auto", "cpu", "paper"), help="as stream's")
@@ -153,9 +165,12 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], help="config override SECTION.FIELD=VALUE")
     args = ap.parse_args(argv)
     variants = args.variants.split(",")
-    bad = [v for v in variants if v not in VARIANTS]
+    bad = [v for v in variants if v not in VARIANTS and v not in INFERENCE]
     if bad:
-        raise UserError(f"unknown variant(s) {bad}; choose from {list(VARIANTS)}")
+        raise UserError(f"unknown variant(s) {bad}; choose from {list(VARIANTS) + list(INFERENCE)}")
+    if any(v in INFERENCE for v in variants) and "default" not in variants:
+        variants.insert(0, "default")  # the map the inference variants render again
+    variants = [v for v in variants if v not in INFERENCE] + [v for v in variants if v in INFERENCE]
     info = backend.init(arch=args.arch)
     budget = args.budget if args.budget != "auto" else ("cpu" if info.arch == "cpu" else "paper")
     out = Path(args.out)
@@ -178,7 +193,10 @@ def main(argv=None) -> int:
         for v in variants:
             if v not in res:  # else done by an earlier, interrupted invocation
                 print(f"{scene.name}: {v} ...", file=sys.stderr, flush=True)
-                res[v] = _run_variant(scene, v, preset, base, budget, out / f"{scene.name}_{v}")
+                if v in INFERENCE:
+                    res[v] = _rerender_variant(scene, v, out, args.eval_every)
+                else:
+                    res[v] = _run_variant(scene, v, preset, base, budget, out / f"{scene.name}_{v}")
                 results_path.write_text(json.dumps(results, indent=1, default=float))
         for name in ["pseudo"] + variants:
             tables.setdefault(level, {}).setdefault(name, []).append(res[name])
