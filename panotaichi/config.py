@@ -152,6 +152,8 @@ class STLConfig:
     claim_same_kind: bool = True  # a segment's overlap counts only tracks of its kind (thing / stuff)
     stuff_class_match: bool = True  # with claim_same_kind: a stuff segment's only tracks of its class
     keep_segments: bool = False  # a segment keeps its pixels unless most are outvoted (False: Eq. 12 per pixel)
+    min_found: float = 0.0  # a track found in fewer of the frames that see it is void in the targets (0: off)
+    found_after: int = 5  # frames that see a track before min_found applies to it
 
 
 @dataclass(frozen=True)

@@ -338,3 +338,22 @@ def test_a_segment_keeps_its_shape_unless_most_of_it_is_outvoted(keep):
     assert (sem[:, 30:35] == 5).all()
     assert (sem[:, 20:23] == (6 if keep else 5)).all()
     assert (sem[:, :20] == 6).all() and (sem[:, 23:30] == 5).all()
+
+
+@pytest.mark.parametrize("min_found", [0.0, 0.5])
+def test_a_track_found_in_few_of_the_frames_that_see_it_is_culled(min_found):
+    # world: a floor. One view hallucinates a rug on world columns 40-49, which no view had seen;
+    # the next views, at the same place, label those columns void, and fill them from the voxels.
+    views = [_plane_view(0, np.full((30, 40), 3), {3: 1}, 0)]
+    wc = _world_columns(10)
+    views.append(_plane_view(10, np.where(wc >= 40, 4, 3)[None].repeat(30, 0), {3: 1, 4: 2}, 1))
+    views += [_plane_view(10, np.where(wc >= 40, 0, 3 + t)[None].repeat(30, 0), {3 + t: 1}, t) for t in range(2, 9)]
+    cfg = STLConfig(persistent=True, min_pixels=5, min_found=min_found, found_after=5)
+    stl = SpatialTemporalLifting(cfg, CATS)
+    classes = [stl([v]).labels[0].semantic()[15] for v in views]
+    assert (classes[1][wc >= 40] == 2).all() and (classes[4][wc >= 40] == 2).all()  # rug, found 1 in 4
+    rug_later = classes[8][wc >= 40]
+    assert (rug_later == (2 if min_found == 0 else -1)).all()  # seen in 8 frames, found in 1: culled
+    assert all((c[wc < 40] == 1).all() for c in classes[1:])  # the floor, found in every frame, stays
+    recalled = stl.recall(*views[8]).semantic()[15]
+    assert (recalled[wc >= 40] == (2 if min_found == 0 else -1)).all()

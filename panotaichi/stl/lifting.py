@@ -48,6 +48,14 @@ votes | pixels | track picks each voxel's winner; the winner's share of the vote
 pixel's confidence, its target value with `soft` (Eq. 12's mean, kept at its largest entry). A
 track's class is the pixel-weighted majority of its segments' classes, so class flicker between
 views is voted away as well.
+
+With `min_found` (off by default) a track is culled from the targets, its pixels void, once
+`found_after` frames have seen it (its voxels won at least `min_pixels` of their pixels) and it
+was found (a segment of the frame joined it) in fewer than that share of them, as ORB-SLAM culls
+map points found in too few of the frames that should see them: a segment that a 2D model
+hallucinated in one or two frames lives on in the voxels that later views only graze, and
+becomes a target in every frame that does (docs/PANOPTIC.md).
+
 In the output a thing track is a segment; the stuff tracks of one class are one segment (a stuff
 class is one segment per image), whose id is that of the first track the class was given to.
 
@@ -111,6 +119,8 @@ class SpatialTemporalLifting:
         self.memory = np.full(self.table.capacity, -1, dtype=np.int64)  # track per voxel slot
         self.track_thing: list[bool] = []
         self.class_votes: list[dict[int, int]] = []  # per track: category id -> pixels
+        self.track_seen: list[int] = []  # per track: frames whose voxels it won (min_pixels of them)
+        self.track_found: list[int] = []  # of those, frames with a segment that joined it
         self.voted: set[int] = set()  # frames whose votes (voxels and classes) are in
         self.split_evidence: dict[int, list[int]] = {}  # thing track -> [frames as one segment, as several]
         # stuff category -> the track whose id its segments take (with stuff_by_class, its one track)
@@ -119,6 +129,8 @@ class SpatialTemporalLifting:
     def _new_track(self, isthing: bool) -> int:
         self.track_thing.append(bool(isthing))
         self.class_votes.append({})
+        self.track_seen.append(0)
+        self.track_found.append(0)
         return len(self.track_thing) - 1
 
     def _claim(self, overlap: np.ndarray, isthing: bool, category: int) -> int:
@@ -203,9 +215,30 @@ class SpatialTemporalLifting:
                 conf[kept] = own_votes[kept] / np.maximum(total[at[kept]], 1)
             refined[take] = vox_label[take]
             conf[take] = share[at[take]]
+            if cfg.min_found > 0:
+                if new[t]:
+                    self._count_sightings(tracks[t], vox_label)
+                culled = self._culled()[np.maximum(refined, 0)] & (refined >= 0)
+                refined[culled], conf[culled] = -1, 0.0
             labels.append(self._to_labels(refined.reshape(h, w)))
             confidence.append(conf.reshape(h, w))
         return LiftResult(labels, confidence, time.perf_counter() - start, kernel_s, int((keys != EMPTY).sum()))
+
+    def _count_sightings(self, own: np.ndarray, vox_label: np.ndarray) -> None:
+        """One frame's sightings: the tracks its voxels' winners show and those its segments
+        joined, each where it holds at least min_pixels of the frame's pixels. own, vox_label:
+        (H*W,) track per pixel, -1 = none."""
+        n, least = len(self.track_thing), self.cfg.min_pixels
+        found = np.bincount(own[own >= 0], minlength=n) >= least
+        seen = found | (np.bincount(vox_label[vox_label >= 0], minlength=n) >= least)
+        self.track_seen = (np.asarray(self.track_seen, np.int64) + seen).tolist()
+        self.track_found = (np.asarray(self.track_found, np.int64) + found).tolist()
+
+    def _culled(self) -> np.ndarray:
+        """(n_tracks,) bool: tracks seen in found_after frames or more and found in fewer than
+        min_found of them."""
+        seen, found = np.asarray(self.track_seen), np.asarray(self.track_found)
+        return (seen >= self.cfg.found_after) & (found < self.cfg.min_found * seen)
 
     def _support(self, slots_t: torch.Tensor, tracks: np.ndarray) -> np.ndarray:
         """(M,) votes for each pixel's track (-1 = none) in its voxel (slots_t (M,))."""
@@ -227,6 +260,8 @@ class SpatialTemporalLifting:
         c2w = torch.from_numpy(np.asarray(pose, np.float32)[None]).to(self.device)
         slots = self.table.lookup(voxel_keys(depth, c2w, frame.intrinsics.K, self.cfg.voxel_size)).cpu().numpy()
         tracks = np.where(slots >= 0, self.memory[np.maximum(slots, 0)], -1)
+        if self.cfg.min_found > 0:
+            tracks[(tracks >= 0) & self._culled()[np.maximum(tracks, 0)]] = -1
         return self._to_labels(tracks.reshape(frame.depth.shape))
 
     def _associate(self, pl: PanopticLabels, slots: np.ndarray, vote: bool) -> np.ndarray:
@@ -293,6 +328,8 @@ class SpatialTemporalLifting:
             "pixels": v.pixels.clone(),
             "track_thing": list(self.track_thing),
             "class_votes": [dict(c) for c in self.class_votes],
+            "track_seen": list(self.track_seen),
+            "track_found": list(self.track_found),
             "voted": sorted(self.voted),
             "split_evidence": {k: list(v) for k, v in self.split_evidence.items()},
             "stuff_ids": dict(self.stuff_ids),
@@ -306,6 +343,9 @@ class SpatialTemporalLifting:
         v.votes, v.pixels = d["votes"].to(self.device).clone(), d["pixels"].to(self.device).clone()
         self.track_thing = list(d["track_thing"])
         self.class_votes = [dict(c) for c in d["class_votes"]]
+        zeros = [0] * len(self.track_thing)  # a checkpoint from before the counts
+        self.track_seen = list(d.get("track_seen", zeros))
+        self.track_found = list(d.get("track_found", zeros))
         self.voted = set(int(i) for i in d["voted"])
         self.split_evidence = {int(k): list(v) for k, v in d.get("split_evidence", {}).items()}
         self.stuff_ids = {int(c): int(t) for c, t in d.get("stuff_ids", {}).items()}
