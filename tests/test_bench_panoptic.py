@@ -10,10 +10,10 @@ ROOT = Path(__file__).resolve().parents[1]
 QUICK = ["mapping.iterations=6", "panoptic.warmup_iterations=30", "panoptic.iterations=6", "panoptic.num_regions=16"]
 
 
-def _bench(out: Path, variants: str) -> subprocess.CompletedProcess:
+def _bench(out: Path, variants: str, *more: str) -> subprocess.CompletedProcess:
     cmd = [sys.executable, str(ROOT / "tools" / "bench_panoptic.py"), "--out", str(out), "--seeds", "0"]
     cmd += ["--noise", "0.7", "--frames", "6", "--size", "64x48", "--gt-poses", "--sequential", "--eval-every", "2"]
-    cmd += ["--variants", variants] + [a for s in QUICK for a in ("--set", s)]
+    cmd += ["--variants", variants, *more] + [a for s in QUICK for a in ("--set", s)]
     return subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=600)
 
 
@@ -32,3 +32,8 @@ def test_inference_variants_render_the_default_map_and_runs_resume(tmp_path):
     again = _bench(tmp_path, "default,conf08")  # all done already: nothing runs again
     assert again.returncode == 0 and " ..." not in again.stderr
     assert json.loads((tmp_path / "results.json").read_text()) == results
+
+    report = _bench(tmp_path, "default,paper", "--report")  # paper was never run: an empty row
+    assert report.returncode == 0 and " ..." not in report.stderr
+    (paper,) = [line.split("|")[2:-1] for line in report.stdout.splitlines() if line.startswith("| paper |")]
+    assert [c.strip() for c in paper] == ["-"] * (len(paper) - 1) + ["0"]

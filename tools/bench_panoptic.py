@@ -28,7 +28,8 @@ inference setting changed (`pipeline/rerender.py`: no second training, so no tra
     no_average   stuff masks taken per pixel, not averaged over 9x9 pixels
 
 Results go to OUT/results.json (an interrupted invocation picks up where it stopped) and one
-markdown table per noise level, means over the seeds, on stdout. On two cores a 300-frame run
+markdown table per noise level, means over the seeds, on stdout; `--report` prints the tables of
+what OUT holds without running the rest (the last column says how many runs a row has). On two cores a 300-frame run
 takes about 20 minutes: --frames and --size make smaller ablations.
 
     .venv/bin/python tools/bench_panoptic.py --out /tmp/abl --seeds 0,1,2 --noise 0.7,1.0 --frames 100
@@ -164,6 +165,9 @@ def main(argv=None) -> int:
     ap.add_argument("--budget", default="auto", choices=("auto", "cpu", "paper"), help="as stream's")
     ap.add_argument("--eval-every", type=int, default=5, help="score every N-th frame")
     ap.add_argument("--arch", default="cpu", choices=backend.ARCHES)
+    ap.add_argument(
+        "--report", action="store_true", help="print the tables of OUT/results.json, running nothing that is missing"
+    )
     ap.add_argument("--set", action="append", default=[], help="config override SECTION.FIELD=VALUE")
     args = ap.parse_args(argv)
     variants = args.variants.split(",")
@@ -193,7 +197,7 @@ def main(argv=None) -> int:
             cfg0 = _config("default", preset, base, budget)
             res["pseudo"] = evaluate_labels(scene, "pred", cfg0.reader, cfg0.eval, progress=False)
         for v in variants:
-            if v not in res:  # else done by an earlier, interrupted invocation
+            if v not in res and not args.report:  # else done by an earlier, interrupted invocation
                 print(f"{scene.name}: {v} ...", file=sys.stderr, flush=True)
                 if v in INFERENCE:
                     res[v] = _rerender_variant(scene, v, out, args.eval_every)
@@ -201,7 +205,9 @@ def main(argv=None) -> int:
                     res[v] = _run_variant(scene, v, preset, base, budget, out / f"{scene.name}_{v}")
                 results_path.write_text(json.dumps(results, indent=1, default=float))
         for name in ["pseudo"] + variants:
-            tables.setdefault(level, {}).setdefault(name, []).append(res[name])
+            runs = tables.setdefault(level, {}).setdefault(name, [])
+            if name in res:
+                runs.append(res[name])
     results_path.write_text(json.dumps(results, indent=1, default=float))
     for level, rows in tables.items():
         print(f"\n### noise {level}: means over {len(rows['pseudo'])} scene(s), {args.frames} frames {args.size}\n")
