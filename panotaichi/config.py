@@ -148,7 +148,7 @@ class STLConfig:
     fill_void: bool = True  # void pixels with depth take their voxel's label
     stuff_by_class: bool = False  # a stuff segment joins its class's one track, not the voxels' track
     split_merged: bool = True  # a thing track several segments of a frame join, more often than one, splits
-    soft: bool = False  # targets weighted by the voxel's vote share (Eq. 12's mean) instead of 0/1
+    soft: bool = True  # targets weighted by the voxel's vote share (Eq. 12's mean); False: 0/1
     claim_same_kind: bool = True  # a segment's overlap counts only tracks of its kind (thing / stuff)
     stuff_class_match: bool = True  # with claim_same_kind: a stuff segment's only tracks of its class
     keep_segments: bool = False  # a segment keeps its pixels unless most are outvoted (False: Eq. 12 per pixel)

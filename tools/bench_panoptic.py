@@ -14,7 +14,7 @@ the defaults:
     no_split     a thing track that one view merged stays merged
     keep         a segment keeps its pixels unless most of them are outvoted in their voxels
     no_replay    lifting trains on the window only (no keyframes from STL's memory of elsewhere)
-    soft         targets weighted by the voxel vote share (Eq. 12's mean)
+    hard         targets 0/1 (the voxel majority), not weighted by its vote share (Eq. 12's mean)
     cull         a track found in under a quarter of the frames that see it is void in the targets
     uniform      every pixel a lifting step scores drawn uniformly, none by segment
     nostl        the raw per-frame pseudo-labels, no STL
@@ -66,7 +66,7 @@ VARIANTS: dict[str, dict] = {
     "no_split": {"stl": {"split_merged": False}},
     "keep": {"stl": {"keep_segments": True}},
     "no_replay": {"panoptic": {"replay_views": 0}},
-    "soft": {"stl": {"soft": True}},
+    "hard": {"stl": {"soft": False}},
     "cull": {"stl": {"min_found": 0.25}},
     "uniform": {"panoptic": {"balance": 0.0}},
     "nostl": {"stl": {"enabled": False}},
