@@ -218,7 +218,7 @@ class SpatialTemporalLifting:
             if cfg.min_found > 0:
                 if new[t]:
                     self._count_sightings(tracks[t], vox_label)
-                culled = self._culled()[np.maximum(refined, 0)] & (refined >= 0)
+                culled = self._culled_at(refined)
                 refined[culled], conf[culled] = -1, 0.0
             labels.append(self._to_labels(refined.reshape(h, w)))
             confidence.append(conf.reshape(h, w))
@@ -234,11 +234,12 @@ class SpatialTemporalLifting:
         self.track_seen = (np.asarray(self.track_seen, np.int64) + seen).tolist()
         self.track_found = (np.asarray(self.track_found, np.int64) + found).tolist()
 
-    def _culled(self) -> np.ndarray:
-        """(n_tracks,) bool: tracks seen in found_after frames or more and found in fewer than
-        min_found of them."""
+    def _culled_at(self, tracks: np.ndarray) -> np.ndarray:
+        """Bool like `tracks` (a track per pixel, -1 = none): pixels whose track was seen in
+        found_after frames or more and found in fewer than min_found of them."""
         seen, found = np.asarray(self.track_seen), np.asarray(self.track_found)
-        return (seen >= self.cfg.found_after) & (found < self.cfg.min_found * seen)
+        culled = (seen >= self.cfg.found_after) & (found < self.cfg.min_found * seen)
+        return (tracks >= 0) & culled[np.maximum(tracks, 0)]
 
     def _support(self, slots_t: torch.Tensor, tracks: np.ndarray) -> np.ndarray:
         """(M,) votes for each pixel's track (-1 = none) in its voxel (slots_t (M,))."""
@@ -261,7 +262,7 @@ class SpatialTemporalLifting:
         slots = self.table.lookup(voxel_keys(depth, c2w, frame.intrinsics.K, self.cfg.voxel_size)).cpu().numpy()
         tracks = np.where(slots >= 0, self.memory[np.maximum(slots, 0)], -1)
         if self.cfg.min_found > 0:
-            tracks[(tracks >= 0) & self._culled()[np.maximum(tracks, 0)]] = -1
+            tracks[self._culled_at(tracks)] = -1
         return self._to_labels(tracks.reshape(frame.depth.shape))
 
     def _associate(self, pl: PanopticLabels, slots: np.ndarray, vote: bool) -> np.ndarray:
