@@ -44,6 +44,9 @@ def test_rerender_applies_inference_overrides(finished_run, tmp_path):
     # every region under the whole image is dropped: nothing is left to score as a true positive
     void = rerender(run_dir, scene, tmp_path / "v", every=2, sets=["panoptic.min_area=1.0"])
     assert void["pq"] == 0.0
+    with pytest.raises(UserError, match="must not be the run's own"):
+        rerender(run_dir, scene, run_dir, every=2)
+    assert (run_dir / "panoptic").is_dir()  # the run's own labels are left alone
     with pytest.raises(UserError, match="unknown option"):
         rerender(run_dir, scene, tmp_path / "x", every=2, sets=["panoptic.no_such=1"])
 

@@ -29,6 +29,8 @@ from panotaichi.pipeline.run import default_core, default_lifter
 def rerender(run: Path, scene_dir, out: Path, every: int = 5, sets=(), per_class: bool = False) -> dict:
     """Render RUN's final map at its poses on every `every`-th frame into out/panoptic/ with
     RUN/config.toml plus `sets` (["section.field=value"]); returns the scores of out/."""
+    if Path(out).resolve() == Path(run).resolve():
+        raise UserError(f"{out}: the output folder must not be the run's own (its panoptic/ would be replaced)")
     cfg = apply_overrides(load_config(run / "config.toml"), parse_set(list(sets)), "--set")
     with open_scene(scene_dir, cfg.reader) as scene:
         intrinsics, categories = scene.intrinsics, scene.categories
