@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import pytest
@@ -49,8 +50,6 @@ def require_shared(*parts: str) -> Path:
 def pytest_sessionfinish(session, exitstatus):
     """A test that left one of rerun's file sinks stuck (a full disk, in process) would hang the
     interpreter's exit in rerun's handlers: fail the session at once, naming the cause."""
-    import sys
-
     recorder = sys.modules.get("panotaichi.record.rerun_recorder")
     if recorder is not None and recorder.STUCK.is_set():
         print("\nerror: a test left a rerun file sink stuck in this process; run it in a subprocess", file=sys.stderr)

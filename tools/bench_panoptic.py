@@ -29,8 +29,8 @@ inference setting changed (`pipeline/rerender.py`: no second training, so no tra
 
 Results go to OUT/results.json (an interrupted invocation picks up where it stopped) and one
 markdown table per noise level, means over the seeds, on stdout; `--report` prints the tables of
-what OUT holds without running the rest (the last column says how many runs a row has). On two cores a 300-frame run
-takes about 20 minutes: --frames and --size make smaller ablations.
+what OUT holds without running the rest (the last column says how many runs a row has). On two
+cores a 300-frame run takes about 20 minutes: --frames and --size make smaller ablations.
 
     .venv/bin/python tools/bench_panoptic.py --out /tmp/abl --seeds 0,1,2 --noise 0.7,1.0 --frames 100
     .venv/bin/python tools/bench_panoptic.py --out /tmp/abl7 --scene ../shared/data/7scenes-redkitchen \\
