@@ -414,3 +414,33 @@ def test_training_ssim_against_its_definition_and_the_kept_target():
     (grad_kept,) = torch.autograd.grad(kept, a)
     assert float(kept) == float(plain) and torch.equal(grad_kept, grad_plain)
     assert torch.equal(view.ssim_target(), ssim_target(b))
+
+
+def test_training_ssim_gradient_against_autograd_of_a_direct_ssim():
+    """SSIM's closed-form backward equals float64 autograd through an independent SSIM (a 2-D
+    convolution with the 11x11 window), on a rendering that strays outside [0, 1] and is
+    anti-correlated with the target in places (A2 < 0), and passes gradcheck."""
+    from panotaichi.slam.losses import ssim
+
+    g = torch.Generator().manual_seed(7)
+    b = torch.rand(17, 23, 3, generator=g, dtype=torch.float64)
+    a = (1.2 - b + 0.3 * torch.rand(17, 23, 3, generator=g, dtype=torch.float64) - 0.2).requires_grad_(True)
+    w1 = torch.exp(-((torch.arange(11, dtype=torch.float64) - 5) ** 2) / (2 * 1.5**2))
+    window = (torch.outer(w1, w1) / torch.outer(w1, w1).sum()).expand(3, 1, 11, 11)
+
+    def direct(x, y):
+        x, y = x.permute(2, 0, 1)[None], y.permute(2, 0, 1)[None]
+        blur = lambda t: torch.nn.functional.conv2d(t, window, padding=5, groups=3)  # noqa: E731
+        mx, my = blur(x), blur(y)
+        sxx, syy, sxy = blur(x * x) - mx * mx, blur(y * y) - my * my, blur(x * y) - mx * my
+        num = (2 * mx * my + 1e-4) * (2 * sxy + 9e-4)
+        return (num / ((mx * mx + my * my + 1e-4) * (sxx + syy + 9e-4))).mean()
+
+    want = direct(a, b)
+    (want_grad,) = torch.autograd.grad(want, a)
+    got = ssim(a, b)
+    (got_grad,) = torch.autograd.grad(got, a)
+    assert float(got) == pytest.approx(float(want), abs=1e-12)
+    assert torch.allclose(got_grad, want_grad, rtol=1e-9, atol=1e-14)
+    small = a.detach()[:9, :12].clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda t: ssim(t, b[:9, :12]), (small,))
