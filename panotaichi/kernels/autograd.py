@@ -4,10 +4,8 @@ Forward and backward each run as one job on the Taichi owner thread (`backend.la
 autograd may call backward from its own thread. Tensors reach the kernels contiguous, detached
 and in the dtype of means_cam (float32, or float64 for gradcheck: a separate compiled set).
 
-Pose gradients come from torch autograd through means_cam = R(q) m + t: no fused kernel. Measured
-with tools/profile.py (pose_autograd_ms), that product and its backward cost 1.6-2.3 ms for the
-76.8k Gaussians of a 320x240 first frame against 58-92 ms CPU for the colour-layer render and
-its backward on the shared 2-core machine, so a fused pose kernel could save at most 2-4%.
+Centres reach `render` in the camera frame: transform.py's `rigid` puts them there, and its
+backward carries their gradients on to the world centres and the pose.
 """
 
 from __future__ import annotations

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from panotaichi.geometry import invert_pose, make_pose, quat_to_rotmat, rotmat_to_quat
+from panotaichi.kernels.transform import rigid
 
 
 def quat_to_rotmat_torch(q: torch.Tensor) -> torch.Tensor:
@@ -27,7 +28,7 @@ def quat_to_rotmat_torch(q: torch.Tensor) -> torch.Tensor:
 def world_to_camera(points: torch.Tensor, c2w: np.ndarray) -> torch.Tensor:
     """points (N,3) world -> (N,3) camera frame of the camera-to-world pose c2w (4,4)."""
     w2c = torch.as_tensor(invert_pose(c2w), dtype=points.dtype, device=points.device)
-    return points @ w2c[:3, :3].T + w2c[:3, 3]
+    return rigid(points, w2c[:3, :3], w2c[:3, 3])
 
 
 def constant_velocity(prev: np.ndarray, last: np.ndarray) -> np.ndarray:

@@ -20,6 +20,7 @@ from panotaichi.config import TrackingConfig
 from panotaichi.geometry import invert_pose, make_pose
 from panotaichi.kernels.config import CULL_PAD, NEAR, TILE
 from panotaichi.kernels.project import cull_factor
+from panotaichi.kernels.transform import rigid
 from panotaichi.map.gaussians import MapSnapshot
 from panotaichi.map.render import render_snapshot
 from panotaichi.slam.keyframes import View
@@ -124,7 +125,7 @@ def _refine(
     tile = max(4, TILE * intr.width // full_width)
     for it in range(1, iterations + 1):
         R = quat_to_rotmat_torch(dq)
-        out = render_snapshot(snap, base @ R.T + dt, intr, tile=tile)
+        out = render_snapshot(snap, rigid(base, R, dt), intr, tile=tile)
         loss = tracking_loss(out, view, cfg)
         value = float(loss.detach())
         if not math.isfinite(value):
