@@ -37,3 +37,25 @@ def test_inference_variants_render_the_default_map_and_runs_resume(tmp_path):
     assert report.returncode == 0 and " ..." not in report.stderr
     (paper,) = [line.split("|")[2:-1] for line in report.stdout.splitlines() if line.startswith("| paper |")]
     assert [c.strip() for c in paper] == ["-"] * (len(paper) - 1) + ["0"]
+
+
+def test_bad_input_is_one_line_without_a_traceback(tmp_path):
+    """An unknown variant is a usage error; a scene that does not exist an error line."""
+    bad = _bench(tmp_path, "default,softest")
+    assert bad.returncode == 2 and "unknown variant(s) ['softest']" in bad.stderr
+    missing = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "tools" / "bench_panoptic.py"),
+            "--out",
+            str(tmp_path),
+            "--scene",
+            str(tmp_path / "none"),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=600,
+    )
+    assert missing.returncode == 1 and "Traceback" not in missing.stderr
+    assert missing.stderr.strip().splitlines()[-1].startswith("error: ")

@@ -173,7 +173,7 @@ def main(argv=None) -> int:
     variants = args.variants.split(",")
     bad = [v for v in variants if v not in VARIANTS and v not in INFERENCE]
     if bad:
-        raise UserError(f"unknown variant(s) {bad}; choose from {list(VARIANTS) + list(INFERENCE)}")
+        ap.error(f"unknown variant(s) {bad}; choose from {list(VARIANTS) + list(INFERENCE)}")
     if any(v in INFERENCE for v in variants) and "default" not in variants:
         variants.insert(0, "default")  # the map the inference variants render again
     variants = [v for v in variants if v not in INFERENCE] + [v for v in variants if v in INFERENCE]
@@ -216,4 +216,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except UserError as e:  # a bad --set, a scene that does not open: one line
+        sys.exit(f"error: {e}")
