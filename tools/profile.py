@@ -34,7 +34,7 @@ with contextlib.redirect_stdout(sys.stderr):
     from panotaichi import backend
     from panotaichi.kernels import render
     from panotaichi.kernels.api import _DTYPES
-    from panotaichi.kernels.config import ALPHA_MIN, KernelConfig
+    from panotaichi.kernels.config import ALPHA_MIN, TILE, KernelConfig
     from panotaichi.kernels.jobs import project_and_bin
     from panotaichi.slam.pose import quat_to_rotmat_torch
 
@@ -152,7 +152,20 @@ def run_scene(run_dir: str, device: str):
     return [t.detach().contiguous().to(device) for t in tensors], width, height
 
 
-def profile_case(name: str, runs: int, layers: str, grads: str, device: str, run_dir: str | None = None) -> dict:
+def tile_share(width: int, height: int, share: float, device: str):
+    """A fixed random share of the image's tiles, as a lifting step draws them; None for all."""
+    if share >= 1.0:
+        return None
+    shape = (-(-height // TILE), -(-width // TILE))
+    order = torch.randperm(shape[0] * shape[1], generator=torch.Generator().manual_seed(0))
+    mask = torch.zeros(shape[0] * shape[1], dtype=torch.bool)
+    mask[order[: max(1, math.ceil(share * mask.numel()))]] = True
+    return mask.view(shape).to(device)
+
+
+def profile_case(
+    name: str, runs: int, layers: str, grads: str, device: str, run_dir: str | None = None, tiles: float = 1.0
+) -> dict:
     if name == "run":
         tensors, width, height = run_scene(run_dir, device)
     else:
@@ -180,8 +193,10 @@ def profile_case(name: str, runs: int, layers: str, grads: str, device: str, run
         backend.launch(project_and_bin, cfg, means.detach(), rad_l, opa_l, val_l, k4, width, height)
         sync()
 
+    mask = tile_share(width, height, tiles, device)
+
     def forward():
-        out = render(*tensors, width, height, layers=layers)
+        out = render(*tensors, width, height, layers=layers, tiles=mask)
         sync()
         return out
 
@@ -210,6 +225,7 @@ def profile_case(name: str, runs: int, layers: str, grads: str, device: str, run
         "gaussians": means.shape[0],
         "layers": layers,
         "grads": grads,
+        "tiles": tiles,
         "contributing_pairs": pairs,
     }
     for key, (wall, cpu) in (
@@ -246,6 +262,13 @@ def main(argv=None) -> int:
         choices=["all", "means"],
         help="means: gradients w.r.t. means_cam only, as tracking needs",
     )
+    ap.add_argument(
+        "--tiles",
+        type=float,
+        default=1.0,
+        metavar="SHARE",
+        help="render only this share of the tiles (fixed, drawn at random), as a lifting step does",
+    )
     ap.add_argument("--json", action="store_true", help="one JSON object per case on stdout")
     ap.add_argument(
         "--stl",
@@ -274,7 +297,7 @@ def main(argv=None) -> int:
         return 2
     device = backend.torch_device()
     for name in names:
-        row = profile_case(name, args.runs, args.layers, args.grads, device, args.run)
+        row = profile_case(name, args.runs, args.layers, args.grads, device, args.run, args.tiles)
         if args.json:
             print(json.dumps(row), flush=True)
         else:

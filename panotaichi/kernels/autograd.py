@@ -15,6 +15,7 @@ import torch
 from panotaichi import backend
 from panotaichi.kernels.config import F_ALPHA, F_C0, F_C2, F_DEPTH, NEAR, O_DC0, O_DC2, O_DOPACITY, O_DR2D, O_DU, O_DV
 from panotaichi.kernels.config import KernelConfig
+from panotaichi.kernels.footprint import k4_of
 from panotaichi.kernels.jobs import backward_job, forward_job
 from panotaichi.types import RenderOutput
 
@@ -61,7 +62,7 @@ class _Render(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, cfg, width, height, tiles, means, rgb, radius, opacity, sem, sem_radius, sem_opacity, K):
-        k4 = [float(x) for x in K.detach().cpu()[[0, 1, 0, 1], [0, 1, 2, 2]]]  # fx fy cx cy
+        k4 = k4_of(K)
         layers = ([(rgb, radius, opacity)] if cfg.color else []) + (
             [(sem, sem_radius, sem_opacity)] if cfg.semantic else []
         )

@@ -18,8 +18,8 @@ import torch.nn.functional as F
 
 from panotaichi.config import TrackingConfig
 from panotaichi.geometry import invert_pose, make_pose
-from panotaichi.kernels.config import CULL_PAD, NEAR, TILE
-from panotaichi.kernels.project import cull_factor
+from panotaichi.kernels.config import NEAR, TILE
+from panotaichi.kernels.footprint import screen_footprint
 from panotaichi.kernels.transform import rigid
 from panotaichi.map.gaussians import MapSnapshot
 from panotaichi.map.render import render_snapshot
@@ -52,10 +52,7 @@ def near_view(
     with torch.no_grad():
         z = base[:, 2]
         front = z > NEAR
-        zs = torch.where(front, z, torch.ones_like(z))
-        u = intr.fx * base[:, 0] / zs + intr.cx
-        v = intr.fy * base[:, 1] / zs + intr.cy
-        reach = cull_factor(snap.opacity) * (0.5 * (intr.fx + intr.fy) * snap.radius / zs) + CULL_PAD
+        u, v, reach = screen_footprint(base, snap.radius, snap.opacity, intr.fx, intr.fy, intr.cx, intr.cy)
         reach = reach + margin * max(intr.width, intr.height)
         inside = (u + reach > 0) & (u - reach < intr.width - 1) & (v + reach > 0) & (v - reach < intr.height - 1)
         keep = torch.where(front, inside, z > -0.1).nonzero()[:, 0]
