@@ -141,7 +141,18 @@ def test_only_what_exists_is_scored(scene_dir, tmp_path):
     poses[:, 0, 3] += 0.01 * np.arange(N)  # drift: 1 cm per frame along x
     write_tum_trajectory(tmp_path / "trajectory.txt", stamps, poses)
     s = evaluate_run(tmp_path, scene_dir, progress=False)
-    assert set(s) == {"ate_rmse_cm", "ate_rmse_unaligned_cm", "ate_pairs", "frames"}
+    assert set(s) == {
+        "ate_rmse_cm",
+        "ate_rmse_unaligned_cm",
+        "ate_pairs",
+        "step_error_max_cm",
+        "step_error_rmse_cm",
+        "frames",
+    }
+    # every step moved 1 cm too far along x
+    assert s["step_error_max_cm"] == pytest.approx(1.0, rel=1e-6) and s["step_error_rmse_cm"] == pytest.approx(
+        1.0, rel=1e-6
+    )
     drift = 0.01 * np.arange(N) * 100
     assert s["ate_rmse_unaligned_cm"] == pytest.approx(np.sqrt(np.mean(drift**2)), rel=1e-6)
     # along the path the drift is a scale error, which a rigid alignment cannot absorb: what is
@@ -156,7 +167,7 @@ def test_cli_table_json_and_errors(scene_dir, tmp_path, capsys):
     assert out["pq"] == pytest.approx(100) and out["psnr"] is None  # inf -> null in strict JSON
     assert main(["eval", str(tmp_path), str(scene_dir)]) == 0
     table = capsys.readouterr().out
-    assert "PQ scene-level" in table and "ATE RMSE" in table and "inf dB" in table
+    assert "PQ scene-level" in table and "ATE RMSE" in table and "inf dB" in table and "step error, worst" in table
     assert main(["eval", "--labels-only", str(scene_dir), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["pq"] < 100
     assert main(["eval", "--labels-only", str(scene_dir), "--per-class"]) == 0

@@ -14,7 +14,7 @@ from panotaichi.eval.panoptic import (
     ScenePanopticAccumulator,
     id_agreement,
 )
-from panotaichi.eval.trajectory import associate, ate_rmse, trajectory_errors, umeyama
+from panotaichi.eval.trajectory import associate, ate_rmse, step_errors, trajectory_errors, umeyama
 from panotaichi.geometry import make_pose, read_tum_trajectory, write_tum_trajectory
 from panotaichi.types import Category, PanopticLabels, Segment
 
@@ -93,6 +93,41 @@ def test_ate_matches_evo_on_perturbed_trajectory(tmp_path):
     assert abs(out["ate_rmse_cm"] / 100 - evo_rmse) < 1e-6
     assert out["ate_rmse_unaligned_cm"] > 50  # the offset is metres
     assert 1.0 < out["ate_rmse_cm"] < 5.0  # ~2 cm noise per axis -> ~3.5 cm
+
+
+def test_step_error_matches_evo_rpe_and_needs_no_alignment():
+    from evo.core import metrics as evo_metrics
+    from evo.core.trajectory import PoseTrajectory3D
+
+    rng = np.random.default_rng(5)
+    gt = random_trajectory(rng, 60)
+    offset = make_pose(Rotation.from_euler("xyz", [10, 70, -30], degrees=True).as_matrix(), [3.0, 1.0, -2.0])
+    np.testing.assert_allclose(step_errors(offset @ gt, gt), 0.0, atol=1e-9)  # a change of world frame
+    est = offset @ gt
+    est[:, :3, 3] += rng.normal(0, 0.01, (len(gt), 3))
+    stamps = np.arange(len(gt), dtype=float)
+    rpe = evo_metrics.RPE(evo_metrics.PoseRelation.translation_part, delta=1, delta_unit=evo_metrics.Unit.frames)
+    rpe.process_data(
+        (
+            PoseTrajectory3D(poses_se3=list(gt), timestamps=stamps),
+            PoseTrajectory3D(poses_se3=list(est), timestamps=stamps),
+        )
+    )
+    steps = step_errors(est, gt)
+    assert steps.shape == (len(gt) - 1,)
+    np.testing.assert_allclose(steps, rpe.error, rtol=1e-9, atol=1e-12)
+    out = trajectory_errors(stamps, est, stamps, gt)
+    assert out["step_error_max_cm"] == pytest.approx(100 * rpe.get_statistic(evo_metrics.StatisticsType.max))
+    assert out["step_error_rmse_cm"] == pytest.approx(100 * rpe.get_statistic(evo_metrics.StatisticsType.rmse))
+
+
+def test_one_jump_is_one_step_error():
+    gt = random_trajectory(np.random.default_rng(6), 20)
+    est = gt.copy()
+    est[8:, :3, 3] += [0.0, 0.03, 0.0]  # the trajectory jumps 3 cm between frames 7 and 8
+    steps = step_errors(est, gt)
+    assert steps[7] == pytest.approx(0.03, rel=1e-9)
+    np.testing.assert_allclose(np.delete(steps, 7), 0.0, atol=1e-12)
 
 
 def test_ate_is_zero_for_identical_and_rms_not_mean():

@@ -34,7 +34,7 @@ from tqdm import tqdm  # noqa: E402
 from panotaichi import backend  # noqa: E402
 from panotaichi.config import load_config, parse_set  # noqa: E402
 from panotaichi.eval.image import depth_l1, psnr  # noqa: E402
-from panotaichi.eval.trajectory import ate_rmse  # noqa: E402
+from panotaichi.eval.trajectory import ate_rmse, step_errors  # noqa: E402
 from panotaichi.io import open_scene  # noqa: E402
 from panotaichi.slam import SlamCore  # noqa: E402
 
@@ -43,9 +43,9 @@ def trajectory_scores(est: list, ref: list) -> dict:
     """ATE RMSE (aligned) and the worst frame-to-frame step error, cm; est, ref lists of c2w (4,4)."""
     if len(ref) != len(est) or len(est) < 3:
         return {"ate_rmse_cm": None, "worst_step_error_cm": None}
-    pe, pr = np.array([p[:3, 3] for p in est]), np.array([p[:3, 3] for p in ref])
-    steps = np.linalg.norm(np.diff(pe, axis=0) - np.diff(pr, axis=0), axis=1)  # a tracking failure is a jump
-    return {"ate_rmse_cm": 100 * ate_rmse(pe, pr), "worst_step_error_cm": 100 * float(steps.max())}
+    est, ref = np.array(est, dtype=np.float64), np.array(ref, dtype=np.float64)
+    ate = ate_rmse(est[:, :3, 3], ref[:, :3, 3])
+    return {"ate_rmse_cm": 100 * ate, "worst_step_error_cm": 100 * float(step_errors(est, ref).max())}
 
 
 def view_scores(core: SlamCore, views: list) -> dict:

@@ -3,7 +3,8 @@
 What is scored, when both sides exist:
 
 - `RUN/trajectory.txt` (TUM) against the scene's ground-truth poses, associated by timestamp:
-  `ate_rmse_cm` (after the SE(3) Umeyama alignment), `ate_rmse_unaligned_cm`, `ate_pairs`.
+  `ate_rmse_cm` (after the SE(3) Umeyama alignment), `ate_rmse_unaligned_cm`, `ate_pairs`, and
+  the frame-to-frame step error `step_error_max_cm` and `step_error_rmse_cm`.
 - `RUN/panoptic/` (COCO panoptic) against the scene's `panoptic_gt/`: `miou`, `pq`, `sq`, `rq`
   (and `pq_th`/`pq_st` ... for things and stuff), `pq_scene` (and `sq_scene`, `rq_scene`,
   `pq_scene_th`, `pq_scene_st`: stuff is one segment per class, as in Panoptic Lifting); and,
@@ -249,9 +250,7 @@ def evaluate_run(
             ate = trajectory_errors(t_est, p_est, np.array(stamps), np.array(poses), cfg.max_time_diff)
         except ValueError as e:
             raise InputError(f"{e} (the run's timestamps should be the frames' own, FORMATS.md)", traj_path) from None
-        out.update(
-            ate_rmse_cm=ate["ate_rmse_cm"], ate_rmse_unaligned_cm=ate["ate_rmse_unaligned_cm"], ate_pairs=ate["pairs"]
-        )
+        out.update({("ate_pairs" if k == "pairs" else k): v for k, v in ate.items()})
     for key, acc in (("psnr", psnr_acc), ("ssim", ssim_acc), ("depth_l1_cm", dl1)):
         if acc.mean() is not None:
             out[key] = acc.mean()
@@ -309,6 +308,8 @@ def format_table(scores: dict) -> str:
         ("ate_rmse_cm", "ATE RMSE", "cm"),
         ("ate_rmse_unaligned_cm", "ATE RMSE (unaligned)", "cm"),
         ("ate_pairs", "poses associated", ""),
+        ("step_error_max_cm", "step error, worst", "cm"),
+        ("step_error_rmse_cm", "step error RMSE", "cm"),
         ("psnr", "PSNR", "dB"),
         ("ssim", "SSIM", ""),
         ("depth_l1_cm", "depth L1", "cm"),

@@ -1,5 +1,6 @@
-"""Trajectory metrics: ATE RMSE after an SE(3) Umeyama alignment (no scale), and unaligned;
-timestamps associated as TUM's tools (and evo) do."""
+"""Trajectory metrics: ATE RMSE after an SE(3) Umeyama alignment (no scale), and unaligned; the
+step error (TUM's relative pose error over one frame); timestamps associated as TUM's tools (and
+evo) do."""
 
 from __future__ import annotations
 
@@ -68,19 +69,41 @@ def ate_rmse(est_positions: np.ndarray, ref_positions: np.ndarray, align: bool =
     return float(np.sqrt(np.mean(np.sum((est - ref) ** 2, axis=1))))
 
 
+def step_errors(poses_est: np.ndarray, poses_ref: np.ndarray) -> np.ndarray:
+    """Translation error of each frame-to-frame motion, in the unit of the poses.
+
+    poses (N,4,4) camera-to-world, associated. Step i compares the motion from pose i to i+1 in
+    pose i's camera frame, est against ref (TUM's RPE with a delta of one), so it needs no
+    alignment and a jump shows where it happens. Returns (N-1,).
+    """
+    est = np.asarray(poses_est, dtype=np.float64)
+    ref = np.asarray(poses_ref, dtype=np.float64)
+    if est.shape != ref.shape or est.ndim != 3 or est.shape[1:] != (4, 4):
+        raise ValueError(f"step_errors needs two (N,4,4) arrays of equal shape, got {est.shape} and {ref.shape}")
+    d_est = np.linalg.inv(est[:-1]) @ est[1:]
+    d_ref = np.linalg.inv(ref[:-1]) @ ref[1:]
+    err = np.linalg.inv(d_ref) @ d_est
+    return np.linalg.norm(err[:, :3, 3], axis=1)
+
+
 def trajectory_errors(t_est, poses_est, t_ref, poses_ref, max_diff: float = 0.01) -> dict:
     """ATE of an estimated trajectory against a reference, associated by timestamp.
 
-    poses (N,4,4) camera-to-world. Returns {"ate_rmse_cm", "ate_rmse_unaligned_cm", "pairs"};
-    ValueError when no timestamps match.
+    poses (N,4,4) camera-to-world. Returns {"ate_rmse_cm", "ate_rmse_unaligned_cm", "pairs"},
+    and with two pairs or more "step_error_max_cm" and "step_error_rmse_cm" (`step_errors` over
+    consecutive pairs); ValueError when no timestamps match.
     """
     ie, ir = associate(t_est, t_ref, max_diff)
     if len(ie) == 0:
         raise ValueError(f"no estimated timestamp lies within {max_diff} of a reference timestamp")
-    pe = np.asarray(poses_est)[ie, :3, 3]
-    pr = np.asarray(poses_ref)[ir, :3, 3]
-    return {
+    est, ref = np.asarray(poses_est)[ie], np.asarray(poses_ref)[ir]
+    pe, pr = est[:, :3, 3], ref[:, :3, 3]
+    out = {
         "ate_rmse_cm": 100.0 * ate_rmse(pe, pr, align=True),
         "ate_rmse_unaligned_cm": 100.0 * ate_rmse(pe, pr, align=False),
         "pairs": int(len(ie)),
     }
+    if len(ie) >= 2:
+        steps = 100.0 * step_errors(est, ref)
+        out.update(step_error_max_cm=float(steps.max()), step_error_rmse_cm=float(np.sqrt(np.mean(steps**2))))
+    return out
