@@ -1,12 +1,12 @@
-"""kernels/footprint.py: the torch culling that picks what to hand the kernels never drops a
-Gaussian the projection kernel would give one of the chosen tiles."""
+"""kernels/footprint.py: the torch footprint, grown by a pixel, covers every tile the projection
+kernel bins a Gaussian into, and is never empty for a Gaussian the kernel bins."""
 
 import pytest
 import torch
 
 from panotaichi import backend
 from panotaichi.kernels.config import KernelConfig
-from panotaichi.kernels.footprint import k4_of, reaching_tiles
+from panotaichi.kernels.footprint import k4_of, screen_footprint
 from panotaichi.kernels.jobs import project_and_bin
 from tests.helpers.kernel_scenes import make_scene, near_plane_scene
 
@@ -31,21 +31,23 @@ def _kernel_rects(tensors, K, width, height, tile):
 
 
 @pytest.mark.parametrize("scene", ["spread", "near_plane"])
-def test_reaching_tiles_keeps_every_gaussian_the_kernel_bins_there(scene):
+def test_footprint_covers_every_tile_the_kernel_bins(scene):
     if scene == "spread":
         tensors, K = make_scene(800, seed=4, spread=1.2)
     else:
         tensors, K = near_plane_scene()
     width, height, tile = 37, 27, 8
     rect = _kernel_rects(tensors, K, width, height, tile)
-    layers = [(tensors[2], tensors[3]), (tensors[5], tensors[6])]
-    g = torch.Generator().manual_seed(9)
-    dropped = 0
-    for _ in range(6):
-        tiles = torch.rand(4, 5, generator=g) < 0.3
-        keep = set(reaching_tiles(tensors[0], layers, k4_of(K), width, height, tile, tiles.reshape(-1)).tolist())
-        for i, (tx0, ty0, tx1, ty1) in enumerate(rect.tolist()):
-            if bool(tiles[ty0:ty1, tx0:tx1].any()):
-                assert i in keep, f"Gaussian {i} has a pair in a chosen tile but was dropped"
-        dropped += len(rect) - len(keep)
-    assert dropped > 0  # the case exercises the cull
+    binned = (rect[:, 2] > rect[:, 0]) & (rect[:, 3] > rect[:, 1])
+    reach = None
+    for radius, opacity in ((tensors[2], tensors[3]), (tensors[5], tensors[6])):
+        u, v, r = screen_footprint(tensors[0], radius, opacity, *k4_of(K))
+        reach = r if reach is None else torch.maximum(reach, r)
+    grown = reach + 1.0
+    for c, size, lo_col in ((u, width, 0), (v, height, 1)):
+        n = -(-size // tile)
+        lo = torch.floor((c - grown).clamp(-1.0, size) / tile).clamp(0, n - 1).long()
+        hi = torch.floor((c + grown).clamp(-1.0, size) / tile).clamp(0, n - 1).long() + 1
+        assert (lo[binned] <= rect[binned, lo_col]).all() and (hi[binned] >= rect[binned, lo_col + 2]).all()
+    assert (reach[binned] > 0).all()
+    assert 0 < int(binned.sum()) < len(rect)  # some Gaussians are culled or off screen

@@ -5,7 +5,6 @@ import torch
 
 from panotaichi.kernels import render, render_dense
 from panotaichi.kernels.config import KernelConfig
-from panotaichi.kernels.footprint import k4_of, reaching_tiles
 from panotaichi.kernels.raster_common import band_rows
 from tests.helpers.kernel_scenes import (
     NAMES,
@@ -161,14 +160,11 @@ def test_cpu_row_bands_forward_and_grads_match_twin(width, height, rows):
 @pytest.mark.parametrize("pixel_threads", PATHS)
 def test_tile_subset_equals_the_full_render_on_its_tiles(pixel_threads):
     """`tiles`: the kept tiles render and differentiate exactly as in the full render, the others
-    stay empty; a loss on the kept tiles' pixels gets the full render's gradients, also where
-    `render` hands the kernels only the Gaussians that reach the kept tiles (here about half)."""
+    stay empty; a loss on the kept tiles' pixels gets the full render's gradients."""
     tensors, K = make_scene(500, seed=21, dtype=torch.float64)
     width, height, tile = 37, 27, 8
     tiles = torch.rand(4, 5, generator=torch.Generator().manual_seed(3)) < 0.4
     assert 0 < int(tiles.sum()) < tiles.numel()
-    reach = reaching_tiles(tensors[0], [tensors[2:4], tensors[5:7]], k4_of(K), width, height, tile, tiles.view(-1))
-    assert 0 < len(reach) < 400
     inside = tiles.repeat_interleave(tile, 0).repeat_interleave(tile, 1)[:height, :width]
 
     def run(**kw):

@@ -4,8 +4,8 @@ sem_opacity, K, width, height, *, layers="both") -> RenderOutput`.
 A stage per file; each kernel comes from a cached factory keyed by what it specialises on:
   transform.py        0  world centres into the camera frame (`rigid`, differentiable in the pose)
   project.py          1  screen centres, radii, exact culling radii, tile rectangles
-                         (footprint.py: the same culling in torch, to hand the kernels only
-                         the Gaussians that reach the tiles a call renders)
+                         (footprint.py: the same culling in torch, for tracking's view
+                         of the map)
   binning.py          2  Gaussian-tile pairs sorted by tile and depth (+ tile_sort.py, CPU)
   raster_forward.py   3  composite each tile's list front to back into per-pixel state
   raster_backward.py  3  walk it back to front into screen-space gradients

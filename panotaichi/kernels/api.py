@@ -12,7 +12,6 @@ import torch
 from panotaichi import backend
 from panotaichi.kernels.autograd import render_fields
 from panotaichi.kernels.config import LAYERS, TILE, KernelConfig
-from panotaichi.kernels.footprint import k4_of, reaching_tiles
 from panotaichi.types import RenderOutput
 
 _DTYPES = {torch.float32: "f32", torch.float64: "f64"}
@@ -112,14 +111,6 @@ def render(
         if not isinstance(tiles, torch.Tensor) or tiles.dtype != torch.bool or tuple(tiles.shape) != shape:
             raise ValueError(f"tiles must be a bool tensor of shape {shape}, not {getattr(tiles, 'shape', tiles)}")
         tiles = tiles.reshape(-1).to(means_cam.device)
-        # The Gaussians that reach none of the tiles would be projected, binned and pulled back
-        # for nothing: most of a lifting step's cost on a grown map (docs/PERFORMANCE.md).
-        footprints = ([(radius, opacity)] if color else []) + ([(sem_radius, sem_opacity)] if semantic else [])
-        keep = reaching_tiles(means_cam, footprints, k4_of(K), int(width), int(height), int(tile), tiles)
-        if keep.numel() < means_cam.shape[0]:
-            means_cam = means_cam[keep]
-            rgb, radius, opacity = (t[keep] if color else None for t in (rgb, radius, opacity))
-            sem, sem_radius, sem_opacity = (t[keep] if semantic else None for t in (sem, sem_radius, sem_opacity))
     if pixel_threads is None:
         pixel_threads = backend.info().arch != "cpu"
     need_app = any(
