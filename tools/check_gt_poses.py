@@ -18,6 +18,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -92,7 +93,8 @@ def main(argv=None) -> int:
             if not scene.has_poses:
                 print(f"check_gt_poses: {args.scene} has no ground-truth poses", file=sys.stderr)
                 return 2
-            checks = check_steps(scene, radius=args.radius, voxel=args.radius)
+            frames = tqdm(scene, total=len(scene), desc="check", unit="frame", file=sys.stderr, leave=False)
+            checks = check_steps(frames, radius=args.radius, voxel=args.radius)
     except UserError as e:
         print(f"check_gt_poses: {e}", file=sys.stderr)
         return 2
