@@ -356,7 +356,7 @@ def test_cpu_budget_below_config_and_options(tmp_path):
 
     seven = write_7scenes(tmp_path / "seven", make_frames(2))
     real = build_config(parse(["stream", str(seven)]), budget="cpu")  # sensor data: more tracking, led by depth
-    assert (real.tracking.iterations, real.tracking.color_weight, real.mapping.iterations) == (40, 0.1, 20)
+    assert (real.tracking.iterations, real.tracking.color_weight, real.mapping.iterations) == (20, 0.1, 8)
     assert real.tracking.init == "velocity" and real.tracking.lr_rotation == 2e-3  # the preset's steps
 
 
