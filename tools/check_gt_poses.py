@@ -76,9 +76,11 @@ def suspect(checks: list[StepCheck], ratio: float) -> list[StepCheck]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("scene", help="scene folder with depth and ground-truth poses")
-    ap.add_argument("--start", type=int, default=0)
-    ap.add_argument("--max-frames", type=int, default=0, help="0 = all")
-    ap.add_argument("--radius", type=float, default=0.01, help="metres within which a point counts as fitting")
+    ap.add_argument("--start", type=int, default=0, help="first frame to read (default: 0)")
+    ap.add_argument("--max-frames", type=int, default=0, help="frames to read from --start; 0 = all")
+    ap.add_argument(
+        "--radius", type=float, default=0.01, help="metres within which a point counts as fitting (also the voxel size)"
+    )
     ap.add_argument("--ratio", type=float, default=0.7, help="flag a pair whose ground-truth fit is below this x ICP's")
     ap.add_argument("--all", action="store_true", help="print every pair, not only the flagged ones")
     args = ap.parse_args(argv)

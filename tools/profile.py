@@ -35,6 +35,7 @@ with contextlib.redirect_stdout(sys.stderr):
     from panotaichi.kernels import render
     from panotaichi.kernels.api import _DTYPES
     from panotaichi.kernels.config import ALPHA_MIN, TILE, KernelConfig
+    from panotaichi.kernels.footprint import k4_of
     from panotaichi.kernels.jobs import project_and_bin
     from panotaichi.slam.pose import quat_to_rotmat_torch
 
@@ -186,7 +187,7 @@ def profile_case(
     )
     lay = ([(rgb, radius, opacity)] if color else []) + ([(sem, sem_radius, sem_opacity)] if semantic else [])
     val_l, rad_l, opa_l = [torch.stack([t[i].detach() for t in lay]).contiguous() for i in range(3)]
-    k4 = [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]
+    k4 = k4_of(K)
     sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
 
     def binning():
