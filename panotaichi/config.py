@@ -65,6 +65,8 @@ class TrackingConfig:
     use_gt_poses: bool = False  # mapping-only run on the dataset's poses (--gt-poses)
     init: str = "velocity"  # starting guess: velocity (Eq. 8) | odometry (ICP from the last frame, slam/odometry.py)
     odometry_method: str = "point_to_plane"  # point_to_plane | hybrid | intensity (Open3D's)
+    odometry_anchor_every: int = 1  # frames between the odometry's reference frames (1: the previous one)
+    odometry_anchor_every: int = 1  # frames between the odometry's reference frames (1: the previous frame)
 
 
 @dataclass(frozen=True)
@@ -270,10 +272,13 @@ _CPU_BUDGET: dict[str, dict[str, Any]] = {
     "record": {"renders_every": 5},
 }
 _CPU_BUDGET_RENDERED: dict[str, dict[str, Any]] = {
-    # steps a tenth of SplaTAM's: the odometry's guess is far closer than constant velocity's
+    # one step, a tenth of SplaTAM's: the odometry's guess (to a reference frame every 5th) is far
+    # closer than constant velocity's, and more steps against the map moved it away (0.26 against
+    # 0.44 cm of ATE with 3 steps, docs/PERFORMANCE.md)
     "tracking": {
         "init": "odometry",
-        "iterations": 4,
+        "odometry_anchor_every": 5,
+        "iterations": 2,
         "coarse_iterations": 0,
         "lr_rotation": 4e-5,
         "lr_translation": 2e-4,

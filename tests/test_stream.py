@@ -327,8 +327,9 @@ def test_cpu_budget_below_config_and_options(tmp_path):
     wide = tiny_scene(tmp_path / "wide", frames=2, size="640x480")
     parse = build_parser().parse_args
     cpu = build_config(parse(["stream", str(wide)]), budget="cpu")
-    assert (cpu.tracking.iterations, cpu.mapping.iterations, cpu.record.renders_every) == (4, 8, 5)
+    assert (cpu.tracking.iterations, cpu.mapping.iterations, cpu.record.renders_every) == (2, 8, 5)
     assert cpu.tracking.init == "odometry" and cpu.tracking.lr_translation == 2e-4
+    assert cpu.tracking.odometry_anchor_every == 5
     with open_scene(wide, cpu.reader) as s:
         assert (s.intrinsics.width, s.intrinsics.height) == (320, 240)
     paper = build_config(parse(["stream", str(wide)]), budget="paper")

@@ -60,7 +60,7 @@ class SlamCore:
         if use_odometry:  # open3d only where it is asked for: the core runs without it (tools/gpu_check.py)
             from panotaichi.slam.odometry import FrameOdometry
 
-            self._odometry = FrameOdometry(intrinsics, cfg.tracking.odometry_method)
+            self._odometry = FrameOdometry(intrinsics, cfg.tracking.odometry_method, cfg.tracking.odometry_anchor_every)
 
     # -- tracking ------------------------------------------------------------------------------
     def track(self, frame: Frame) -> TrackResult:
@@ -70,25 +70,30 @@ class SlamCore:
         if tcfg.use_gt_poses and frame.pose_gt is None:
             raise InputError(f"frame {frame.name} has no ground-truth pose (tracking.use_gt_poses is set)")
         loss, iterations, start = 0.0, 0, ""
-        step = self._odometry.step(frame) if self._odometry is not None else None
+        predicted = None
+        if self._odometry is not None:
+            expected = constant_velocity(*self._recent) if len(self._recent) == 2 else None
+            predicted = self._odometry.predict(frame, expected)
         if self._init_index is None:
             pose = np.eye(4) if frame.pose_gt is None else np.asarray(frame.pose_gt, np.float64)
             self._initialise(view_of(frame, pose, self.device))
         elif tcfg.use_gt_poses:
             pose = np.asarray(frame.pose_gt, np.float64)
         else:
-            guess, start = self._guess(step)
+            guess, start = self._guess(predicted)
             view = view_of(frame, guess, self.device)
             pose, loss, iterations = track_frame(self._snapshot, view, guess, self.intrinsics, tcfg)
         self.poses[frame.index] = pose
         self._recent = (self._recent + [pose])[-2:]
+        if self._odometry is not None:
+            self._odometry.settle(pose)
         return TrackResult(pose, float(loss), iterations, time.perf_counter() - t0, start)
 
-    def _guess(self, step: np.ndarray | None) -> tuple[np.ndarray, str]:
-        """Tracking's starting pose and what gave it (TrackResult.start): the last pose moved by
-        the odometry step where there is one, else constant velocity (Eq. 8), else the last pose."""
-        if step is not None:
-            return self._recent[-1] @ step, "odometry"
+    def _guess(self, predicted: np.ndarray | None) -> tuple[np.ndarray, str]:
+        """Tracking's starting pose and what gave it (TrackResult.start): the odometry's where
+        there is one, else constant velocity (Eq. 8), else the last pose."""
+        if predicted is not None:
+            return predicted, "odometry"
         if len(self._recent) == 2:
             return constant_velocity(*self._recent), "constant velocity"
         return self._recent[-1], "last pose"
