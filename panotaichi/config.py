@@ -65,7 +65,6 @@ class TrackingConfig:
     use_gt_poses: bool = False  # mapping-only run on the dataset's poses (--gt-poses)
     init: str = "velocity"  # starting guess: velocity (Eq. 8) | odometry (ICP from the last frame, slam/odometry.py)
     odometry_method: str = "point_to_plane"  # point_to_plane | hybrid | intensity (Open3D's)
-    odometry_anchor_every: int = 1  # frames between the odometry's reference frames (1: the previous one)
     odometry_anchor_every: int = 1  # frames between the odometry's reference frames (1: the previous frame)
 
 
@@ -384,6 +383,7 @@ AT_LEAST_ONE = {
     "tracking.coarse_factor",
     "segment.image_size",
     "record.renders_every",
+    "tracking.odometry_anchor_every",
 }
 FRACTIONS = {
     "segment.confidence",

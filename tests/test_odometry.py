@@ -122,6 +122,8 @@ def test_tracking_starts_from_the_odometry_guess(frames):
 def test_unknown_init_is_a_config_error():
     with pytest.raises(ConfigError, match="tracking.init = 'flow'"):
         apply_overrides(Config(), {"tracking": {"init": "flow"}})
+    with pytest.raises(ConfigError, match="tracking.odometry_anchor_every = 0: must be at least 1"):
+        apply_overrides(Config(), {"tracking": {"odometry_anchor_every": 0}})
 
 
 def test_the_run_says_where_tracking_started(frames, tmp_path):

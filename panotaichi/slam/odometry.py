@@ -63,6 +63,8 @@ class FrameOdometry:
         self._prev, self._ref, self._cur, self._since = None, None, None, 0
 
     def predict(self, frame: Frame, expected: np.ndarray | None = None) -> np.ndarray | None:
+        """The frame's c2w (4,4) or None; expected (4,4): the pose a registration to the reference
+        must agree with (None: any)."""
         self._cur = _rgbd(frame)
         if self._ref is not None and self._ref is not self._prev:
             c2w = self._register(self._ref)
