@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -11,6 +12,12 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 # CI clones main into a fresh folder with a copy of shared/ beside it.
 SHARED_DATA = Path(os.environ.get("PANOTAICHI_SHARED_DATA", ROOT.parent / "shared" / "data"))
+
+# A background job of a non-interactive shell starts with SIGINT ignored, and a child inherits an
+# ignored signal through exec: the Ctrl-C tests would then interrupt nothing. A handled one is
+# reset to the default in each child, which is what those tests expect.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def pytest_addoption(parser):
