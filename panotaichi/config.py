@@ -256,8 +256,8 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 # between the dataset preset and --config. "paper" is the presets' settings as they are. "cpu"
 # is the cheapest that still tracks well on two cores (the figures are in docs/PERFORMANCE.md):
 # frames at most 320 px wide; on rendered depth (Replica, synthetic) tracking starts from RGB-D
-# odometry and refines it in 4 steps of a tenth of the usual size against the map, SplaTAM's
-# mapping cut to 8 iterations;
+# odometry to a reference frame renewed every 5th and refines it by one step of a tenth of the
+# usual size against the map, SplaTAM's mapping cut to 8 iterations;
 # half the lifting steps, each scoring 2048 pixels of an eighth of the view's labelled tiles and
 # rendering only those tiles; the map's renders recorded every 5th frame. On real sensor data,
 # where odometry starts no closer than constant velocity, tracking keeps constant velocity and
