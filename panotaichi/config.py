@@ -115,6 +115,7 @@ class PanopticConfig:
     no_object_weight: float = 0.1  # CE weight of the no-object class (MaskFormer's eos_coef)
     sample_pixels: int = 4096  # labelled pixels drawn per view and iteration (0: all of them, Eq. 13)
     replay_views: int = 3  # keyframes from outside the window added to each lifting call's views
+    final_passes: int = 3  # at the end of a run, each keyframe trained on this many times more (0: off)
     anchor_tracks: bool = True  # bind an STL track to its matched region for good (persistent STL only)
     anchor_after: int = 3  # frames a track is matched in before it is bound
     views_per_step: int = 1  # of the T views, scored per iteration, taken in turn (0: all T, Eq. 13)

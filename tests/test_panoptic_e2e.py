@@ -176,14 +176,39 @@ def test_a_track_seen_in_enough_frames_keeps_its_region(tiny_scene):
     assert not PanopticLifter(paper, scene.intrinsics, scene.categories, core.gmap).anchoring
 
 
+def _mapped_and_lifted(scene, cfg: Config) -> tuple[SlamCore, PanopticLifter]:
+    """The open scene's frames tracked, mapped and lifted one after another."""
+    core = SlamCore(cfg, scene.intrinsics)
+    lifter = PanopticLifter(cfg, scene.intrinsics, scene.categories, core.gmap)
+    for f in scene:
+        res = core.map(f, core.track(f).pose)
+        lifter.lift(res.window, res.replay)
+    return core, lifter
+
+
 def test_binding_leaves_regions_free_for_new_tracks(tiny_scene):
-    cfg = _anchoring_config(num_regions=4, anchor_after=1)
     with open_scene(tiny_scene) as scene:
-        core = SlamCore(cfg, scene.intrinsics)
-        lifter = PanopticLifter(cfg, scene.intrinsics, scene.categories, core.gmap)
-        for f in scene:
-            res = core.map(f, core.track(f).pose)
-            lifter.lift(res.window, res.replay)
+        _, lifter = _mapped_and_lifted(scene, _anchoring_config(num_regions=4, anchor_after=1))
     segments = len(set(lifter.stl.stuff_ids.values())) + sum(lifter.stl.track_thing)
     assert segments > 4  # more tracks than regions came ...
     assert len(lifter.anchors) == 3  # ... and of the 4 regions one is kept free for them
+
+
+def test_the_final_pass_trains_on_every_keyframe_and_lowers_their_loss(tiny_scene):
+    every_frame = {"mapping": {"keyframe_every": 1}, "panoptic": {"sample_pixels": 0}}
+    cfg = apply_overrides(_anchoring_config(num_regions=16, anchor_after=3), every_frame)
+    with open_scene(tiny_scene) as scene:
+        core, lifter = _mapped_and_lifted(scene, cfg)
+        keyframes = [(v.frame, v.c2w) for v in core.keyframes.views]
+        targets = [lifter._recalled(f, p) for f, p in keyframes]
+
+        def loss() -> float:
+            return float(np.mean([lifter._view_loss(t).total.item() for t in targets]))
+
+        off = PanopticLifter(
+            apply_overrides(cfg, {"panoptic": {"final_passes": 0}}), scene.intrinsics, scene.categories, core.gmap
+        )
+        assert off.refine(keyframes) == 0
+        before = loss()
+        assert lifter.refine(keyframes) == cfg.panoptic.final_passes * len(keyframes) == 3 * 8
+        assert loss() < 0.95 * before  # 0.86 here

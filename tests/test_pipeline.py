@@ -151,26 +151,44 @@ def test_stage_failure_mid_run_then_resume(scene, tmp_path, sequential):
     assert sorted(RrdContents(tmp_path / "r" / "recording.rrd").poses()) == list(range(N))
 
 
-def test_ctrl_c_in_process_keeps_outputs(scene, tmp_path):
-    """Ctrl-C (KeyboardInterrupt in the main thread) at frame 3: stops, writes, re-raises."""
-    core_f, lift_f = factories(0.05)
+def _interrupting(core_f, at: int = 3):
+    """A core factory whose cores press Ctrl-C (KeyboardInterrupt in the main thread) at frame `at`."""
 
-    def interrupting(cfg, intr):
+    def make(cfg, intr):
         core = core_f(cfg, intr)
         track = core.track
 
         def track_and_interrupt(frame):
-            if frame.index == 3:
+            if frame.index == at:
                 _thread.interrupt_main()
             return track(frame)
 
         core.track = track_and_interrupt
         return core
 
+    return make
+
+
+def test_ctrl_c_in_process_keeps_outputs(scene, tmp_path):
+    """Ctrl-C at frame 3: stops, writes, re-raises."""
+    core_f, lift_f = factories(0.05)
     with pytest.raises(KeyboardInterrupt):
-        run(scene, config(), tmp_path / "r", core_factory=interrupting, lifter_factory=lift_f, progress=False)
+        run(scene, config(), tmp_path / "r", core_factory=_interrupting(core_f), lifter_factory=lift_f, progress=False)
     _check_partial(tmp_path / "r", before=4)
     assert json.loads((tmp_path / "r" / "metrics.json").read_text())["status"] == "interrupted"
+
+
+def test_the_final_lifting_pass_runs_once_a_run_is_complete(scene, tmp_path):
+    made: list = []
+    core_f, lift_f = factories(made=made)
+    m = run(scene, config(), tmp_path / "r", core_factory=core_f, lifter_factory=lift_f, progress=False)
+    lifter = made[1]
+    assert lifter.refined == [f"after frame {N - 1}"] and m["final_lifting_steps"] == 0
+    assert load_checkpoint(tmp_path / "r")["lifter"] == lifter.state_dict()  # saved after the pass
+    core_f, lift_f = factories(0.05, made := [])
+    with pytest.raises(KeyboardInterrupt):
+        run(scene, config(), tmp_path / "i", core_factory=_interrupting(core_f), lifter_factory=lift_f, progress=False)
+    assert made[1].refined == []  # an interrupted run resumes from the map as streamed
 
 
 def test_recording_has_every_frame_and_the_trajectory(scene, tmp_path):

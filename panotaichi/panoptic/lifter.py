@@ -15,6 +15,11 @@ view, and the Hungarian matching assigns only the free regions. Re-matched per v
 that a new object took carried its class along with it, and the rooms behind the camera were
 rendered as whatever their regions were matched to last (docs/PANOPTIC.md).
 
+At the end of a run, `refine` trains once more on every keyframe (`panoptic.final_passes` times,
+labelled from STL's memory): what the camera left long ago is otherwise revisited only by the
+few replayed views per call, and the final map forgot a class seen in one stretch of the
+sequence in some runs (docs/PANOPTIC.md).
+
 `render_panoptic(pose)` renders the semantic layer, runs the head and MaskFormer's panoptic
 post-processing; thing ids are region indices + 1, stable across views.
 """
@@ -284,19 +289,7 @@ class PanopticLifter:
         self.seen.update(f.index for f, _ in views)
         if not targets:
             return LiftStats(0.0, 0, time.perf_counter() - start, stl_s, 0, 0, 0.0, 0.0, 0.0)
-        iterations = pc.warmup_iterations if warm else pc.iterations
-        sums = np.zeros(4)
-        done = 0
-        order = torch.randperm(len(targets), generator=self.gen).tolist()
-        per_step = pc.views_per_step or len(targets)
-        for it in range(iterations):
-            picked = [targets[order[(it * per_step + v) % len(order)]] for v in range(min(per_step, len(targets)))]
-            terms = self._step(picked)
-            if terms is None:
-                break
-            sums += [t.item() for t in terms]
-            done += 1
-        mean = sums / max(done, 1)
+        mean, done = self._train(targets, pc.warmup_iterations if warm else pc.iterations)
         return LiftStats(
             float(mean[0]),
             done,
@@ -308,6 +301,35 @@ class PanopticLifter:
             float(mean[2]),
             float(mean[3]),
         )
+
+    def _train(self, targets: list[_Target], iterations: int) -> tuple[np.ndarray, int]:
+        """`iterations` steps over `targets`, `views_per_step` views a step taken in turn from a
+        shuffled order; returns the mean (total, ce, dice, focal) and the steps done."""
+        sums, done = np.zeros(4), 0
+        order = torch.randperm(len(targets), generator=self.gen).tolist()
+        per_step = self.cfg.panoptic.views_per_step or len(targets)
+        for it in range(iterations):
+            picked = [targets[order[(it * per_step + v) % len(order)]] for v in range(min(per_step, len(targets)))]
+            terms = self._step(picked)
+            if terms is None:
+                break
+            sums += [t.item() for t in terms]
+            done += 1
+        return sums / max(done, 1), done
+
+    def refine(self, keyframes: list[tuple[Frame, np.ndarray]]) -> int:
+        """At the end of a run: train on every keyframe [(Frame, c2w)] `panoptic.final_passes`
+        times, each labelled from STL's memory (as a replayed view), so that the final map still
+        knows what the camera left long ago (replay alone revisits each keyframe a few times).
+        Returns the steps done."""
+        pc = self.cfg.panoptic
+        if pc.final_passes < 1 or not self.seen:
+            return 0
+        targets = [t for t in (self._recalled(f, p) for f, p in keyframes) if t is not None]
+        if not targets:
+            return 0
+        per_step = pc.views_per_step or len(targets)
+        return self._train(targets, -(-pc.final_passes * len(targets) // per_step))[1]
 
     # -- inference ------------------------------------------------------------------------------
     def render_panoptic(self, pose: np.ndarray) -> tuple[np.ndarray, dict[int, Segment]]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import errno
 import json
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -54,6 +55,18 @@ class _Attempts:
             self.disk_full = self.disk_full or getattr(e, "errno", None) == errno.ENOSPC or low_on_space(self.run_dir)
 
 
+def _final_lifting(core, lifter) -> dict:
+    """Lifting's last pass over every keyframe (`PanopticLifter.refine`), before the checkpoint and
+    the final renders; its steps and seconds for metrics.json. A failure costs only the pass."""
+    start = time.perf_counter()
+    try:
+        steps = lifter.refine([(v.frame, v.c2w) for v in core.keyframes.views])
+    except Exception as e:
+        say(f"warning: the final lifting pass failed ({type(e).__name__}: {e}); the map is kept as streamed")
+        return {}
+    return {"final_lifting_steps": steps, "final_lifting_seconds": time.perf_counter() - start}
+
+
 def _final_outputs(run_dir, cfg, core, lifter, trajectory, categories, progress) -> None:
     """Render the final map at every evaluated frame's estimated pose: renders/ and panoptic/."""
     every = max(cfg.eval.eval_every, 1)
@@ -76,17 +89,19 @@ def finish_run(ctx: RunContext, outcome: Outcome) -> dict:
     could not be written is listed in metrics["write_failures"]."""
     out = _Attempts(ctx.start.run_dir)
     run_dir, cfg, rows = ctx.start.run_dir, ctx.start.cfg, ctx.trajectory.rows
+    done = outcome.status == "complete" and bool(rows)
+    refined = _final_lifting(ctx.core, ctx.lifter) if done and ctx.lifter is not None else {}
     out.attempt("the checkpoint", ctx.checkpoint)
     if rows:
         out.attempt("map.ply", lambda: save_ply(ctx.core.gmap, run_dir / "map.ply"))
-    if outcome.status == "complete" and rows:
+    if done:
         out.attempt(
             "the final renders",
             lambda: _final_outputs(
                 run_dir, cfg, ctx.core, ctx.lifter, ctx.trajectory, ctx.facts.categories, ctx.progress
             ),
         )
-    metrics = _metrics(ctx, outcome)
+    metrics = {**_metrics(ctx, outcome), **refined}
     if outcome.evaluate:
 
         def score():

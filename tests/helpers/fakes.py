@@ -52,12 +52,17 @@ def fake_pose(frame) -> np.ndarray:
     return pose
 
 
+class _NoKeyframes:
+    views: list = []
+
+
 class FakeCore:
     """SlamCore's interface. `delay` seconds per call makes overlap of threads observable."""
 
     def __init__(self, cfg, intrinsics, delay: float = 0.0):
         self.cfg, self.K, self.delay = cfg, intrinsics, delay
         self.gmap = GaussianMap(10_000)
+        self.keyframes = _NoKeyframes()
         self.calls: list[tuple[str, int, float, float]] = []  # (what, frame index, start, end)
         self._lock = threading.Lock()
         self.tracked: list[int] = []
@@ -105,6 +110,11 @@ class FakeLifter:
         self.K = intrinsics
         self.cats = sorted(categories)
         self.lifted: list[int] = []
+        self.refined: list[str] = []  # the state of the run at each final pass
+
+    def refine(self, keyframes) -> int:
+        self.refined.append("after frame %d" % self.lifted[-1] if self.lifted else "before any frame")
+        return len(keyframes)
 
     def lift(self, window, replay=None) -> FakeLift:
         self.lifted.append(window[0][0].index)
