@@ -82,6 +82,7 @@ def test_paper_mode_lifts_all_pixels_of_all_views_with_soft_targets(tiny_scene):
         },
     )
     assert cfg.panoptic.sample_pixels == 0 and cfg.panoptic.views_per_step == 0 and cfg.stl.soft
+    assert cfg.panoptic.replay_views == 0 and cfg.panoptic.final_passes == 0
     with open_scene(tiny_scene) as scene:
         frames = list(scene)[:2]
         core = SlamCore(cfg, scene.intrinsics)

@@ -14,6 +14,7 @@ the defaults:
     no_split     a thing track that one view merged stays merged
     keep         a segment keeps its pixels unless most of them are outvoted in their voxels
     no_replay    lifting trains on the window only (no keyframes from STL's memory of elsewhere)
+    no_final_pass  no last lifting pass over every keyframe at the end of the run
     hard         targets 0/1 (the voxel majority), not weighted by its vote share (Eq. 12's mean)
     cull         a track found in under a quarter of the frames that see it is void in the targets
     uniform      every pixel a lifting step scores drawn uniformly, none by segment
@@ -66,6 +67,7 @@ VARIANTS: dict[str, dict] = {
     "no_split": {"stl": {"split_merged": False}},
     "keep": {"stl": {"keep_segments": True}},
     "no_replay": {"panoptic": {"replay_views": 0}},
+    "no_final_pass": {"panoptic": {"final_passes": 0}},
     "hard": {"stl": {"soft": False}},
     "cull": {"stl": {"min_found": 0.25}},
     "uniform": {"panoptic": {"balance": 0.0}},
