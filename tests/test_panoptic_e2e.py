@@ -210,6 +210,8 @@ def test_the_final_pass_trains_on_every_keyframe_and_lowers_their_loss(tiny_scen
             apply_overrides(cfg, {"panoptic": {"final_passes": 0}}), scene.intrinsics, scene.categories, core.gmap
         )
         assert off.refine(keyframes) == 0
+        fresh = PanopticLifter(cfg, scene.intrinsics, scene.categories, core.gmap)
+        assert fresh.refine(keyframes) == 0  # nothing lifted yet: STL's memory labels no pixel
         before = loss()
         assert lifter.refine(keyframes) == cfg.panoptic.final_passes * len(keyframes) == 3 * 8
         assert loss() < 0.95 * before  # 0.86 here

@@ -307,7 +307,7 @@ class PanopticLifter:
         shuffled order; returns the mean (total, ce, dice, focal) and the steps done."""
         sums, done = np.zeros(4), 0
         order = torch.randperm(len(targets), generator=self.gen).tolist()
-        per_step = self.cfg.panoptic.views_per_step or len(targets)
+        per_step = self._views_per_step(len(targets))
         for it in range(iterations):
             picked = [targets[order[(it * per_step + v) % len(order)]] for v in range(min(per_step, len(targets)))]
             terms = self._step(picked)
@@ -317,19 +317,19 @@ class PanopticLifter:
             done += 1
         return sums / max(done, 1), done
 
+    def _views_per_step(self, n_targets: int) -> int:
+        return self.cfg.panoptic.views_per_step or n_targets
+
     def refine(self, keyframes: list[tuple[Frame, np.ndarray]]) -> int:
         """At the end of a run: train on every keyframe [(Frame, c2w)] `panoptic.final_passes`
         times, each labelled from STL's memory (as a replayed view), so that the final map still
         knows what the camera left long ago (replay alone revisits each keyframe a few times).
         Returns the steps done."""
-        pc = self.cfg.panoptic
-        if pc.final_passes < 1 or not self.seen:
-            return 0
-        targets = [t for t in (self._recalled(f, p) for f, p in keyframes) if t is not None]
+        passes = self.cfg.panoptic.final_passes
+        targets = [t for t in (self._recalled(f, p) for f, p in keyframes) if t is not None] if passes else []
         if not targets:
             return 0
-        per_step = pc.views_per_step or len(targets)
-        return self._train(targets, -(-pc.final_passes * len(targets) // per_step))[1]
+        return self._train(targets, -(-passes * len(targets) // self._views_per_step(len(targets))))[1]
 
     # -- inference ------------------------------------------------------------------------------
     def render_panoptic(self, pose: np.ndarray) -> tuple[np.ndarray, dict[int, Segment]]:

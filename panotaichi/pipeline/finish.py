@@ -55,10 +55,12 @@ class _Attempts:
             self.disk_full = self.disk_full or getattr(e, "errno", None) == errno.ENOSPC or low_on_space(self.run_dir)
 
 
-def _final_lifting(core, lifter) -> dict:
+def _final_lifting(core, lifter, cfg, progress: bool) -> dict:
     """Lifting's last pass over every keyframe (`PanopticLifter.refine`), before the checkpoint and
     the final renders; its steps and seconds for metrics.json. A failure costs only the pass."""
     start = time.perf_counter()
+    if progress and cfg.panoptic.final_passes:
+        say(f"last lifting pass: {len(core.keyframes.views)} keyframes x {cfg.panoptic.final_passes}")
     try:
         steps = lifter.refine([(v.frame, v.c2w) for v in core.keyframes.views])
     except Exception as e:
@@ -90,7 +92,7 @@ def finish_run(ctx: RunContext, outcome: Outcome) -> dict:
     out = _Attempts(ctx.start.run_dir)
     run_dir, cfg, rows = ctx.start.run_dir, ctx.start.cfg, ctx.trajectory.rows
     done = outcome.status == "complete" and bool(rows)
-    refined = _final_lifting(ctx.core, ctx.lifter) if done and ctx.lifter is not None else {}
+    refined = _final_lifting(ctx.core, ctx.lifter, cfg, ctx.progress) if done and ctx.lifter is not None else {}
     out.attempt("the checkpoint", ctx.checkpoint)
     if rows:
         out.attempt("map.ply", lambda: save_ply(ctx.core.gmap, run_dir / "map.ply"))

@@ -359,6 +359,8 @@ class SpatialTemporalLifting:
         """Labels from a frame's tracks (-1 = void): a thing track is its own segment, the stuff
         tracks of one class are one segment (a stuff class is one segment per image), whose id is
         the first track that class was given to, so it holds across frames too."""
+        if not self.track_thing:  # nothing lifted yet: every pixel void
+            return PanopticLabels(np.zeros(refined.shape, np.int32), {}, self.categories)
         present = np.unique(refined[refined >= 0])
         ids = np.arange(len(self.track_thing))
         for t in present:
