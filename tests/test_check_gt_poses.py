@@ -1,15 +1,44 @@
 """tools/check_gt_poses.py: ground-truth steps that the scene's own depth does not support."""
 
+import re
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from tests.conftest import require_shared
+from panotaichi.geometry import make_pose, write_tum_trajectory
+from tests.conftest import require_shared, tool_module
 
 ROOT = Path(__file__).resolve().parents[1]
 TOOL = str(ROOT / "tools" / "check_gt_poses.py")
+
+
+def _turning_path(n: int) -> np.ndarray:
+    """n camera-to-world poses along a curve, turning about y: (n,4,4)."""
+    out = []
+    for i in range(n):
+        a = 0.05 * i
+        R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+        out.append(make_pose(R, np.array([0.01 * i, 0.002 * i * i, 0.5])))
+    return np.array(out)
+
+
+def test_taking_the_references_step_undoes_a_missed_jump():
+    # An estimate equal to the reference but for one step, after which it is off by a rigid move:
+    # with the reference's step taken there it is the reference again; elsewhere it is untouched.
+    tool = tool_module("check_gt_poses")
+    ref = _turning_path(12)
+    stamps = np.arange(12, dtype=np.float64)
+    off = make_pose(np.eye(3), np.array([0.03, -0.01, 0.02]))
+    est = ref.copy()
+    est[6:] = off @ ref[6:]
+    fixed = tool.with_reference_steps(stamps, est, stamps, ref, [(5.0, 6.0)])
+    np.testing.assert_allclose(fixed, ref, atol=1e-12)
+    kept = tool.with_reference_steps(stamps, est, stamps, ref, [(2.0, 3.0)])
+    np.testing.assert_allclose(kept, est, atol=1e-12)  # that step already agreed
+    absent = tool.with_reference_steps(stamps[:6], est[:6], stamps, ref, [(5.0, 6.0)])
+    np.testing.assert_allclose(absent, est[:6], atol=0)  # the run lacks the later frame
 
 
 def test_flags_the_redkitchen_glitch_and_only_it():
@@ -31,6 +60,26 @@ def test_flags_the_redkitchen_glitch_and_only_it():
     others = np.array([table[f] for f in table if f != 122])
     assert (others[:, 2] > 0.8 * others[:, 3]).all() and (others[:, 0] < 1.5).all()
     assert "1 of 7 steps flagged" in done.stdout
+
+
+def test_run_ate_with_the_glitch_step_taken(tmp_path):
+    # A run whose trajectory is the ground truth but for the glitch, where it moves as ICP does
+    # (0.7 cm, not 3.6): as scored it has an ATE; with the ground truth's step taken there, none.
+    scene = require_shared("7scenes-redkitchen")
+    gt = np.array([np.loadtxt(scene / f"frame-{i:06d}.pose.txt") for i in range(118, 126)])
+    step = np.linalg.inv(gt[3]) @ gt[4]  # 121 -> 122
+    step[:3, 3] *= 0.2
+    est = gt.copy()
+    est[4:] = gt[3] @ step @ np.linalg.inv(gt[4]) @ gt[4:]
+    write_tum_trajectory(tmp_path / "trajectory.txt", np.arange(118, 126, dtype=np.float64), est)
+    cmd = [sys.executable, TOOL, str(scene), "--start", "118", "--max-frames", "8", "--run", str(tmp_path)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    line = done.stdout.strip().splitlines()[-1]
+    found = re.search(r"ATE ([0-9.]+) cm; ([0-9.]+) cm with the ground truth's step", line)
+    assert found, line
+    scored, fixed = float(found[1]), float(found[2])
+    assert scored > 0.5 and fixed < 1e-3, line
 
 
 def test_a_missing_scene_is_one_line(tmp_path):

@@ -1,7 +1,6 @@
 """tools/gpu_check.py and what it relies on: the core runs without the packages the GPU machine
 lacks, the comparison and summary pieces, a part that fails or runs out of time, a short dry run."""
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -11,16 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.conftest import tool_module
+
 ROOT = Path(__file__).resolve().parents[1]
 TOOL = ROOT / "tools" / "gpu_check.py"
-
-
-def _tool():
-    spec = importlib.util.spec_from_file_location("gpu_check", TOOL)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("gpu_check", mod)  # dataclasses look their module up there
-    spec.loader.exec_module(sys.modules["gpu_check"])
-    return sys.modules["gpu_check"]
 
 
 # Run in a fresh interpreter: import the kernels, the SLAM core, the map and the lifting stage with
@@ -114,7 +107,7 @@ def test_blocked_imports_fail_and_others_do_not():
 
 
 def test_compare_against_the_twin_and_the_cpu():
-    tool = _tool()
+    tool = tool_module("gpu_check")
     rng = np.random.default_rng(0)
     twin = {"color": rng.random((4, 5, 3)).astype(np.float32), "grad_means_cam": rng.random((7, 3))}
     ref = {f"twin/{k}": v for k, v in twin.items()}
@@ -139,7 +132,7 @@ def test_compare_against_the_twin_and_the_cpu():
 
 
 def test_a_failing_part_and_a_timeout_are_recorded_and_the_run_goes_on(tmp_path):
-    tool = _tool()
+    tool = tool_module("gpu_check")
     run = tool.Run(tool.DRY, tmp_path, "abc1234", deadline=60)
 
     def fails(budget):

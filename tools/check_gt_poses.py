@@ -5,9 +5,12 @@ frame by the ground truth's relative pose and by point-to-plane ICP between the 
 images; the share of points that land within --radius of the other cloud (the fit) is printed
 for both. A pair whose ground-truth fit falls far below ICP's is a step the depth does not
 support: a glitch in the ground truth, which inflates a tracker's step error and ATE there
-(docs/PERFORMANCE.md has one on 7-Scenes redkitchen). Needs open3d.
+(docs/PERFORMANCE.md has one on 7-Scenes redkitchen). With --run, the ATE of that run's
+trajectory is printed as scored and with the ground truth's own step taken at each flagged pair
+(the estimate after it moved rigidly to agree there): the share of the ATE the glitches cost.
+Needs open3d.
 
-    .venv/bin/python tools/check_gt_poses.py ../shared/data/7scenes-redkitchen --max-frames 400
+    .venv/bin/python tools/check_gt_poses.py ../shared/data/7scenes-redkitchen --max-frames 400 [--run RUN]
 """
 
 from __future__ import annotations
@@ -24,6 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from panotaichi.config import ReaderConfig  # noqa: E402
 from panotaichi.errors import UserError  # noqa: E402
+from panotaichi.eval.trajectory import associate, trajectory_errors  # noqa: E402
+from panotaichi.geometry import read_tum_trajectory  # noqa: E402
 from panotaichi.io import open_scene  # noqa: E402
 
 
@@ -34,6 +39,7 @@ class StepCheck:
     icp_step_cm: float  # ICP's
     gt_fit: float  # share of the later frame's points within the radius under the ground truth's pose
     icp_fit: float  # the same under ICP's
+    stamps: tuple[float, float]  # the earlier and the later frame's timestamps
 
 
 def _cloud(frame, voxel: float):
@@ -63,7 +69,8 @@ def check_steps(frames, radius: float = 0.01, voxel: float = 0.01) -> list[StepC
             fit_gt = reg.evaluate_registration(cloud, prev_cloud, radius, rel_gt).fitness
             fit_icp = reg.evaluate_registration(cloud, prev_cloud, radius, icp.transformation).fitness
             cm = 100.0 * np.linalg.norm(rel_gt[:3, 3]), 100.0 * np.linalg.norm(icp.transformation[:3, 3])
-            out.append(StepCheck(frame.frame_id, float(cm[0]), float(cm[1]), float(fit_gt), float(fit_icp)))
+            stamps = (prev.timestamp, frame.timestamp)
+            out.append(StepCheck(frame.frame_id, float(cm[0]), float(cm[1]), float(fit_gt), float(fit_icp), stamps))
         prev, prev_cloud = frame, cloud
     return out
 
@@ -71,6 +78,34 @@ def check_steps(frames, radius: float = 0.01, voxel: float = 0.01) -> list[StepC
 def suspect(checks: list[StepCheck], ratio: float) -> list[StepCheck]:
     """The pairs whose ground-truth fit is below `ratio` times ICP's."""
     return [c for c in checks if c.gt_fit < ratio * c.icp_fit]
+
+
+def with_reference_steps(stamps, poses, ref_stamps, ref_poses, steps) -> np.ndarray:
+    """The estimated poses (N,4,4) at `stamps` with the reference's relative pose taken at each
+    step in `steps` ((earlier, later) timestamps): every pose from the later frame on is moved
+    by the one rigid transform that makes the estimate's step there equal the reference's."""
+    out = np.array(poses, dtype=np.float64)
+    ref = dict(zip(np.asarray(ref_stamps, np.float64).tolist(), np.asarray(ref_poses, np.float64)))
+    for t0, t1 in sorted(steps, key=lambda s: s[1]):
+        found, rows = associate(np.array([t0, t1]), stamps, max_diff=0.0)
+        if len(found) < 2 or t0 not in ref or t1 not in ref:
+            continue  # the run has not both frames
+        a, b = int(rows[0]), int(rows[1])
+        move = out[a] @ np.linalg.inv(ref[t0]) @ ref[t1] @ np.linalg.inv(out[b])
+        later = np.asarray(stamps) >= t1
+        out[later] = move @ out[later]
+    return out
+
+
+def run_ate(run: Path, gt: list[tuple[float, np.ndarray]], flagged: list[StepCheck]) -> tuple[float, float]:
+    """(ATE cm as scored, ATE cm with the reference's step at the flagged pairs) of RUN's trajectory."""
+    stamps, poses = read_tum_trajectory(run / "trajectory.txt")
+    ref_stamps = np.array([t for t, _ in gt])
+    ref_poses = np.array([p for _, p in gt])
+    scored = trajectory_errors(stamps, poses, ref_stamps, ref_poses, max_diff=0.0)["ate_rmse_cm"]
+    fixed_poses = with_reference_steps(stamps, poses, ref_stamps, ref_poses, [c.stamps for c in flagged])
+    fixed = trajectory_errors(stamps, fixed_poses, ref_stamps, ref_poses, max_diff=0.0)["ate_rmse_cm"]
+    return scored, fixed
 
 
 def main(argv=None) -> int:
@@ -83,6 +118,12 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--ratio", type=float, default=0.7, help="flag a pair whose ground-truth fit is below this x ICP's")
     ap.add_argument("--all", action="store_true", help="print every pair, not only the flagged ones")
+    ap.add_argument(
+        "--run",
+        type=Path,
+        default=None,
+        help="a stream run folder of this scene: its ATE with and without the flagged steps",
+    )
     args = ap.parse_args(argv)
     try:
         import open3d  # noqa: F401
@@ -95,12 +136,14 @@ def main(argv=None) -> int:
             if not scene.has_poses:
                 print(f"check_gt_poses: {args.scene} has no ground-truth poses", file=sys.stderr)
                 return 2
+            gt: list[tuple[float, np.ndarray]] = []
             frames = tqdm(scene, total=len(scene), desc="check", unit="frame", file=sys.stderr, leave=False)
-            checks = check_steps(frames, radius=args.radius, voxel=args.radius)
+            checks = check_steps(_noting_poses(frames, gt), radius=args.radius, voxel=args.radius)
+            flagged = suspect(checks, args.ratio)
+            ates = run_ate(args.run, gt, flagged) if args.run is not None else None
     except UserError as e:
         print(f"check_gt_poses: {e}", file=sys.stderr)
         return 2
-    flagged = suspect(checks, args.ratio)
     print("frame  gt step cm  icp step cm  gt fit  icp fit")
     for c in checks if args.all else flagged:
         print(f"{c.frame:5d}  {c.gt_step_cm:10.2f}  {c.icp_step_cm:11.2f}  {c.gt_fit:6.3f}  {c.icp_fit:7.3f}")
@@ -109,7 +152,17 @@ def main(argv=None) -> int:
         f"{len(flagged)} of {len(checks)} steps flagged (ground-truth fit < {args.ratio} x ICP's); "
         f"median ground-truth fit {np.median(fits):.3f}"
     )
+    if ates is not None:
+        print(f"{args.run}: ATE {ates[0]:.3f} cm; {ates[1]:.3f} cm with the ground truth's step at the flagged pairs")
     return 0
+
+
+def _noting_poses(frames, gt: list):
+    """The frames, each one's (timestamp, ground-truth pose) appended to `gt` as it passes."""
+    for frame in frames:
+        if frame.pose_gt is not None:
+            gt.append((frame.timestamp, np.asarray(frame.pose_gt, np.float64)))
+        yield frame
 
 
 if __name__ == "__main__":
