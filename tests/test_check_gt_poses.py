@@ -82,6 +82,14 @@ def test_run_ate_with_the_glitch_step_taken(tmp_path):
     assert scored > 0.5 and fixed < 1e-3, line
 
 
+def test_a_run_without_a_trajectory_is_one_line_before_the_scan(tmp_path):
+    scene = require_shared("7scenes-redkitchen")
+    cmd = [sys.executable, TOOL, str(scene), "--max-frames", "400", "--run", str(tmp_path)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=60)  # the scan takes minutes
+    assert done.returncode == 2 and "trajectory file not found" in done.stderr
+    assert "Traceback" not in done.stderr and len(done.stderr.strip().splitlines()) == 1
+
+
 def test_a_missing_scene_is_one_line(tmp_path):
     cmd = [sys.executable, TOOL, str(tmp_path / "nowhere")]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)

@@ -26,7 +26,7 @@ from tqdm import tqdm
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from panotaichi.config import ReaderConfig  # noqa: E402
-from panotaichi.errors import UserError  # noqa: E402
+from panotaichi.errors import InputError, UserError  # noqa: E402
 from panotaichi.eval.trajectory import associate, trajectory_errors  # noqa: E402
 from panotaichi.geometry import read_tum_trajectory  # noqa: E402
 from panotaichi.io import open_scene  # noqa: E402
@@ -87,7 +87,7 @@ def with_reference_steps(stamps, poses, ref_stamps, ref_poses, steps) -> np.ndar
     out = np.array(poses, dtype=np.float64)
     ref = dict(zip(np.asarray(ref_stamps, np.float64).tolist(), np.asarray(ref_poses, np.float64)))
     for t0, t1 in sorted(steps, key=lambda s: s[1]):
-        found, rows = associate(np.array([t0, t1]), stamps, max_diff=0.0)
+        found, rows = associate(np.array([t0, t1]), stamps)
         if len(found) < 2 or t0 not in ref or t1 not in ref:
             continue  # the run has not both frames
         a, b = int(rows[0]), int(rows[1])
@@ -97,14 +97,18 @@ def with_reference_steps(stamps, poses, ref_stamps, ref_poses, steps) -> np.ndar
     return out
 
 
-def run_ate(run: Path, gt: list[tuple[float, np.ndarray]], flagged: list[StepCheck]) -> tuple[float, float]:
-    """(ATE cm as scored, ATE cm with the reference's step at the flagged pairs) of RUN's trajectory."""
-    stamps, poses = read_tum_trajectory(run / "trajectory.txt")
+def run_ate(trajectory, gt: list[tuple[float, np.ndarray]], flagged: list[StepCheck]) -> tuple[float, float]:
+    """(ATE cm as `eval` scores it, ATE cm with the reference's step at the flagged pairs) of a
+    run's trajectory (timestamps (N,), poses (N,4,4)); InputError when no timestamp matches."""
+    stamps, poses = trajectory
     ref_stamps = np.array([t for t, _ in gt])
     ref_poses = np.array([p for _, p in gt])
-    scored = trajectory_errors(stamps, poses, ref_stamps, ref_poses, max_diff=0.0)["ate_rmse_cm"]
     fixed_poses = with_reference_steps(stamps, poses, ref_stamps, ref_poses, [c.stamps for c in flagged])
-    fixed = trajectory_errors(stamps, fixed_poses, ref_stamps, ref_poses, max_diff=0.0)["ate_rmse_cm"]
+    try:
+        scored = trajectory_errors(stamps, poses, ref_stamps, ref_poses)["ate_rmse_cm"]
+        fixed = trajectory_errors(stamps, fixed_poses, ref_stamps, ref_poses)["ate_rmse_cm"]
+    except ValueError as e:  # no timestamp in common: a run of another scene or slice
+        raise InputError(f"the run's trajectory does not match the frames read: {e}") from None
     return scored, fixed
 
 
@@ -136,11 +140,12 @@ def main(argv=None) -> int:
             if not scene.has_poses:
                 print(f"check_gt_poses: {args.scene} has no ground-truth poses", file=sys.stderr)
                 return 2
+            trajectory = read_tum_trajectory(args.run / "trajectory.txt") if args.run is not None else None
             gt: list[tuple[float, np.ndarray]] = []
             frames = tqdm(scene, total=len(scene), desc="check", unit="frame", file=sys.stderr, leave=False)
             checks = check_steps(_noting_poses(frames, gt), radius=args.radius, voxel=args.radius)
             flagged = suspect(checks, args.ratio)
-            ates = run_ate(args.run, gt, flagged) if args.run is not None else None
+            ates = run_ate(trajectory, gt, flagged) if trajectory is not None else None
     except UserError as e:
         print(f"check_gt_poses: {e}", file=sys.stderr)
         return 2
