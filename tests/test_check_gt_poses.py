@@ -6,7 +6,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
+from panotaichi.errors import InputError
 from panotaichi.geometry import make_pose, write_tum_trajectory
 from tests.conftest import require_shared, tool_module
 
@@ -60,6 +62,14 @@ def test_flags_the_redkitchen_glitch_and_only_it():
     others = np.array([table[f] for f in table if f != 122])
     assert (others[:, 2] > 0.8 * others[:, 3]).all() and (others[:, 0] < 1.5).all()
     assert "1 of 7 steps flagged" in done.stdout
+
+
+def test_a_trajectory_of_other_frames_is_an_input_error():
+    tool = tool_module("check_gt_poses")
+    ref = _turning_path(4)
+    gt = list(zip([0.0, 1.0, 2.0, 3.0], ref))
+    with pytest.raises(InputError, match="does not match the frames read"):
+        tool.run_ate((np.array([10.0, 11.0]), ref[:2]), gt, [])
 
 
 def test_run_ate_with_the_glitch_step_taken(tmp_path):
