@@ -35,11 +35,15 @@ def test_taking_the_references_step_undoes_a_missed_jump():
     off = make_pose(np.eye(3), np.array([0.03, -0.01, 0.02]))
     est = ref.copy()
     est[6:] = off @ ref[6:]
-    fixed = tool.with_reference_steps(stamps, est, stamps, ref, [(5.0, 6.0)])
+
+    def step(i):  # the reference's step from frame i to i + 1
+        return float(i), float(i + 1), np.linalg.inv(ref[i]) @ ref[i + 1]
+
+    fixed = tool.with_reference_steps(stamps, est, [step(5)])
     np.testing.assert_allclose(fixed, ref, atol=1e-12)
-    kept = tool.with_reference_steps(stamps, est, stamps, ref, [(2.0, 3.0)])
+    kept = tool.with_reference_steps(stamps, est, [step(2)])
     np.testing.assert_allclose(kept, est, atol=1e-12)  # that step already agreed
-    absent = tool.with_reference_steps(stamps[:6], est[:6], stamps, ref, [(5.0, 6.0)])
+    absent = tool.with_reference_steps(stamps[:6], est[:6], [step(5)])
     np.testing.assert_allclose(absent, est[:6], atol=0)  # the run lacks the later frame
 
 

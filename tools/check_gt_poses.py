@@ -40,6 +40,7 @@ class StepCheck:
     gt_fit: float  # share of the later frame's points within the radius under the ground truth's pose
     icp_fit: float  # the same under ICP's
     stamps: tuple[float, float]  # the earlier and the later frame's timestamps
+    gt_rel: np.ndarray  # (4,4) the ground truth's relative pose: later camera -> earlier camera
 
 
 def _cloud(frame, voxel: float):
@@ -70,7 +71,8 @@ def check_steps(frames, radius: float = 0.01, voxel: float = 0.01) -> list[StepC
             fit_icp = reg.evaluate_registration(cloud, prev_cloud, radius, icp.transformation).fitness
             cm = 100.0 * np.linalg.norm(rel_gt[:3, 3]), 100.0 * np.linalg.norm(icp.transformation[:3, 3])
             stamps = (prev.timestamp, frame.timestamp)
-            out.append(StepCheck(frame.frame_id, float(cm[0]), float(cm[1]), float(fit_gt), float(fit_icp), stamps))
+            row = (float(cm[0]), float(cm[1]), float(fit_gt), float(fit_icp), stamps, rel_gt)
+            out.append(StepCheck(frame.frame_id, *row))
         prev, prev_cloud = frame, cloud
     return out
 
@@ -80,20 +82,20 @@ def suspect(checks: list[StepCheck], ratio: float) -> list[StepCheck]:
     return [c for c in checks if c.gt_fit < ratio * c.icp_fit]
 
 
-def with_reference_steps(stamps, poses, ref_stamps, ref_poses, steps) -> np.ndarray:
-    """The estimated poses (N,4,4) at `stamps` with the reference's relative pose taken at each
-    step in `steps` ((earlier, later) timestamps): every pose from the later frame on is moved
-    by the one rigid transform that makes the estimate's step there equal the reference's."""
+def with_reference_steps(stamps, poses, steps) -> np.ndarray:
+    """The estimated poses (N,4,4) at `stamps` (time order) with the reference's relative pose
+    taken at each of `steps` [(earlier stamp, later stamp, (4,4) later -> earlier camera)]: every
+    pose from the later frame on is moved by the one rigid transform that makes the estimate's
+    step there equal the reference's. Steps whose frames the run lacks are left out."""
+    stamps = np.asarray(stamps, np.float64)
     out = np.array(poses, dtype=np.float64)
-    ref = dict(zip(np.asarray(ref_stamps, np.float64).tolist(), np.asarray(ref_poses, np.float64)))
-    for t0, t1 in sorted(steps, key=lambda s: s[1]):
+    for t0, t1, rel in sorted(steps, key=lambda s: s[1]):
         found, rows = associate(np.array([t0, t1]), stamps)
-        if len(found) < 2 or t0 not in ref or t1 not in ref:
-            continue  # the run has not both frames
+        if len(found) < 2:
+            continue
         a, b = int(rows[0]), int(rows[1])
-        move = out[a] @ np.linalg.inv(ref[t0]) @ ref[t1] @ np.linalg.inv(out[b])
-        later = np.asarray(stamps) >= t1
-        out[later] = move @ out[later]
+        move = out[a] @ rel @ np.linalg.inv(out[b])
+        out[b:] = move @ out[b:]
     return out
 
 
@@ -103,7 +105,7 @@ def run_ate(trajectory, gt: list[tuple[float, np.ndarray]], flagged: list[StepCh
     stamps, poses = trajectory
     ref_stamps = np.array([t for t, _ in gt])
     ref_poses = np.array([p for _, p in gt])
-    fixed_poses = with_reference_steps(stamps, poses, ref_stamps, ref_poses, [c.stamps for c in flagged])
+    fixed_poses = with_reference_steps(stamps, poses, [(*c.stamps, c.gt_rel) for c in flagged])
     try:
         scored = trajectory_errors(stamps, poses, ref_stamps, ref_poses)["ate_rmse_cm"]
         fixed = trajectory_errors(stamps, fixed_poses, ref_stamps, ref_poses)["ate_rmse_cm"]
