@@ -198,3 +198,18 @@ def test_tile_subset_shape_is_checked():
     tensors, K = make_scene(10, seed=1)
     with pytest.raises(ValueError, match="tiles must be a bool tensor of shape"):
         render(*tensors, K, 37, 27, tile=8, tiles=torch.ones(3, 5, dtype=torch.bool))
+
+
+def test_cpu_lane_windows_wide_boxes_and_sub_pixel_gaussians_match_twin():
+    """The CPU kernels do a box row LANES columns at a time: boxes several windows wide, boxes
+    that end inside a window, and sub-pixel Gaussians (the direct exponential) in one scene, the
+    forward and every gradient against the twin."""
+    from panotaichi.kernels.config import LANES, RECUR_MIN_R
+
+    tensors, K = make_scene(500, seed=5, z=(0.25, 5.0), radius=(0.01, 0.15))
+    m, r = tensors[0], tensors[2]
+    r2d = float(K[0, 0]) * r / m[:, 2]  # screen radius, pixels
+    assert int((2 * 3 * r2d > 3 * LANES).sum()) >= 10  # boxes over three windows wide
+    assert int((r2d < RECUR_MIN_R).sum()) >= 10
+    assert_forward_matches(tensors, K, 45, 35, pixel_threads=False)
+    assert_grads_match(tensors, K, 45, 35, pixel_threads=False)

@@ -42,6 +42,8 @@ NOT_STOPPED = float(2**24)
 # balanced, few enough that the (chunks x tiles) count table stays small.
 BIN_CHUNKS = 32
 
+# Columns of a box row the CPU kernels do at once (raster_common.py): one AVX2 register of float32.
+LANES = 8
 TILE = 16  # tile side in pixels: 256 threads per GPU block, a 1 KiB float plane per CPU tile
 # The CPU kernels run one task per layer and row band of a tile, and cut tiles into row bands
 # only where an image has fewer tasks than MIN_CPU_TASKS, so that each thread's share of the

@@ -12,7 +12,7 @@ import torch
 
 from panotaichi import backend
 from panotaichi.kernels.binning import bin_pairs, chunk_counts
-from panotaichi.kernels.config import BSTATE, F_T, FSTATE, GDATA, GOUT, NOT_STOPPED, KernelConfig
+from panotaichi.kernels.config import FSTATE, GDATA, GOUT, NOT_STOPPED, KernelConfig
 from panotaichi.kernels.project import cull_factor, project_kernels
 from panotaichi.kernels.raster_backward import backward_kernel
 from panotaichi.kernels.raster_common import cpu_schedule
@@ -92,9 +92,6 @@ def backward_job(cfg: KernelConfig, means, radius, k4, width, height, saved, sta
     """Stage 3 backward, then the projection's. saved: forward_job's; g_vals (L,H,W,3), g_depth
     (H,W) or None, g_alpha (L,H,W). Returns (g_means (N,3), g_radius (L,N), g_out (L,N,GOUT))."""
     sorted_gdata, rect, tile_start, pairs, sched = saved
-    # The CPU path keeps per-pixel scratch; the GPU path keeps it in registers.
-    scratch = state[..., F_T].numel() if not cfg.gpu else 1
-    bstate = torch.empty(scratch, BSTATE, dtype=means.dtype, device=means.device)
     if g_depth is None:
         g_depth = torch.zeros(1, 1, dtype=means.dtype, device=means.device)
     g_out = torch.zeros(radius.shape[0], means.shape[0], GOUT, dtype=means.dtype, device=means.device)
@@ -111,7 +108,6 @@ def backward_job(cfg: KernelConfig, means, radius, k4, width, height, saved, sta
         g_alpha,
         g_depth,
         rect,
-        bstate,
         g_out,
     )
     g_means = torch.zeros_like(means)

@@ -16,11 +16,11 @@ import functools
 import taichi as ti
 
 from panotaichi.kernels.config import ALPHA_MAX, ALPHA_MIN, B_DALPHA, B_DC0, B_DC1, B_DC2, B_DDEPTH, B_LAST
-from panotaichi.kernels.config import B_SUFFIX, B_T, BSTATE, F_LAST, F_T, FSTATE, GDATA, GOUT, R_X0, R_X1
+from panotaichi.kernels.config import B_SUFFIX, B_T, BSTATE, F_LAST, F_T, FSTATE, GDATA, GOUT, LANES, R_X0, R_X1
 from panotaichi.kernels.config import G_C0, G_C1, G_C2, G_CULL, G_OPACITY, G_R2D, G_U, G_V, G_Z, R_Y0, R_Y1
 from panotaichi.kernels.config import O_DC0, O_DC1, O_DC2, O_DOPACITY, O_DR2D, O_DU, O_DV, O_DZ, KernelConfig
 from panotaichi.kernels.project import real_type
-from panotaichi.kernels.raster_common import box, n_layers, pixel_row, raster_funcs, row_span, step, touches_rows
+from panotaichi.kernels.raster_common import box, n_layers, pixel_row, raster_funcs, row_span, touches_rows
 from panotaichi.kernels.tasks import task_of
 
 
@@ -31,7 +31,6 @@ def backward_kernel(cfg: KernelConfig):
     gvec = ti.types.ndarray(dtype=ti.types.vector(GDATA, real), ndim=2)
     ovec = ti.types.ndarray(dtype=ti.types.vector(GOUT, real), ndim=2)
     fvec = ti.types.ndarray(dtype=ti.types.vector(FSTATE, real), ndim=1)
-    bvec = ti.types.ndarray(dtype=ti.types.vector(BSTATE, real), ndim=1)
     arr2, arr3 = ti.types.ndarray(dtype=real, ndim=2), ti.types.ndarray(dtype=real, ndim=3)
     v3arr3 = ti.types.ndarray(dtype=ti.types.vector(3, real), ndim=3)
     iarr1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
@@ -48,34 +47,31 @@ def backward_kernel(cfg: KernelConfig):
         return comps + ([O_DOPACITY, O_DC0, O_DC1, O_DC2] if appearance else [])
 
     @ti.func
-    def pair_grad(bs, gd, e, oe, a, dx, dy, acc, depth: ti.template()):
-        """One pair's backward: updates the pixel state bs (T, suffix) and the Gaussian's
-        gradient record acc (du, dv, dz, dr2d, do, dc0..2). a = min(0.99, oe), oe = o e.
-        acc[O_DU], acc[O_DV], acc[O_DR2D] collect the geometric terms without their per-Gaussian
-        factors 2 inv and 2 inv / r2d, which `finish` applies once per record, not once per pair.
+    def pair_grad(bs, gd, e, oe, a, dx, dy, ok, depth: ti.template()):
+        """One pair's backward, without a branch (the CPU path runs it on vector lanes): the pixel
+        state bs (T, suffix) after it and the pair's share of the Gaussian's gradient record
+        (du, dv, dz, dr2d, do, dc0..2); where ok is false, bs unchanged and a zero share.
+        a = min(0.99, oe), oe = o e. The du, dv, dr2d terms lack their per-Gaussian factors
+        2 inv and 2 inv / r2d, which `finish` applies once per record, not once per pair.
         depth: the layer renders depth (its values include z)."""
         i1a = 1.0 / (1.0 - a)
         tt = bs[B_T] * i1a  # T in front of this Gaussian, undoing its (1 - a)
-        w = a * tt
+        w = ti.select(ok, a * tt, 0.0)
         gc = bs[B_DC0] * gd[G_C0] + bs[B_DC1] * gd[G_C1] + bs[B_DC2] * gd[G_C2] + bs[B_DALPHA]
+        share = ti.Vector([0.0] * GOUT, dt=real)
         if ti.static(depth):
             gc += bs[B_DDEPTH] * gd[G_Z]
-            acc[O_DZ] += bs[B_DDEPTH] * w
+            share[O_DZ] = bs[B_DDEPTH] * w
         d_a = tt * gc - bs[B_SUFFIX] * i1a  # the later Gaussians' share shrinks with (1 - a)
         bs[B_SUFFIX] += gc * w
-        bs[B_T] = tt
+        bs[B_T] = ti.select(ok, tt, bs[B_T])
+        d_a = ti.select(ok & (oe < ALPHA_MAX), d_a, 0.0)  # a clamped alpha has no gradient
         if ti.static(appearance):
-            acc[O_DC0] += bs[B_DC0] * w
-            acc[O_DC1] += bs[B_DC1] * w
-            acc[O_DC2] += bs[B_DC2] * w
-        if oe < ALPHA_MAX:  # a clamped alpha has no gradient
-            if ti.static(appearance):
-                acc[O_DOPACITY] += d_a * e
-            q = d_a * a  # dL/d(exponent); the exponent is -(dx^2 + dy^2) inv
-            acc[O_DU] += q * dx
-            acc[O_DV] += q * dy
-            acc[O_DR2D] += q * (dx * dx + dy * dy)
-        return bs, acc
+            share[O_DC0], share[O_DC1], share[O_DC2] = bs[B_DC0] * w, bs[B_DC1] * w, bs[B_DC2] * w
+            share[O_DOPACITY] = d_a * e
+        q = d_a * a  # dL/d(exponent); the exponent is -(dx^2 + dy^2) inv
+        share[O_DU], share[O_DV], share[O_DR2D] = q * dx, q * dy, q * (dx * dx + dy * dy)
+        return bs, share
 
     @ti.func
     def finish(acc, inv, r):
@@ -106,25 +102,38 @@ def backward_kernel(cfg: KernelConfig):
         return ti.Vector([st[F_T], 0.0, gv[0], gv[1], gv[2], ga, gd, last], dt=real)
 
     @ti.func
-    def band_grads(gd, kl, l: ti.template(), x0, x1, y0, y1, width, height, bstate: ti.template()):
+    def band_grads(gd, kl, l: ti.template(), x0, x1, y0, y1, planes: ti.template()):
         """CPU path: Gaussian gd's (tile-local index kl) gradient record over the band's pixels
-        in its box that it reaches before they stopped; updates their backward state."""
+        in its box that it reaches before they stopped; updates their backward state in the
+        band's planes (one per BSTATE slot, raster_common.py), a box row LANES columns at a time,
+        the pixels outside the box or stopped before it masked. The record is summed per lane,
+        then over the lanes."""
         u, v, o = gd[G_U], gd[G_V], gd[G_OPACITY]
+        depth = ti.static(l == 0 and has_depth)
+        sums = ti.Matrix([[0.0] * LANES for _ in range(GOUT)], dt=real)  # (GOUT, LANES)
+        inv, recur, rx0, rx1, ry0, ry1, ex, qx, ey0, qy0, m = box(x0, x1, y0, y1, u, v, gd[G_CULL], gd[G_R2D])
+        direct = ti.Vector([0.0] * LANES, dt=real)
+        for w in range((rx1 - rx0 + LANES) // LANES):
+            exl, dxl, ex, qx, cols, col0 = rf.window(w, rx0, rx1, x0, u, ex, qx, m)
+            ey, qy = ey0, qy0
+            for py in range(ry0, ry1 + 1):
+                f = rf.lanes_of_row(exl, dxl, ey, py - v, recur, inv, direct)
+                base = rf.plane_index(py - y0, col0)
+                for j in range(LANES):  # a loop, not ti.static: LLVM's loop vectoriser takes it whole
+                    i = base + j
+                    e = ti.select(recur, exl[j], direct[j]) * f
+                    a = ti.min(ALPHA_MAX, o * e)
+                    ok = (a >= ALPHA_MIN) & (kl < planes[B_LAST][i]) & (j <= cols)  # &, not and: no branch
+                    bs = ti.Vector([p[i] for p in planes], dt=real)
+                    bs, share = pair_grad(bs, gd, e, o * e, a, dxl[j], py - v, ok, depth)
+                    planes[B_T][i], planes[B_SUFFIX][i] = bs[B_T], bs[B_SUFFIX]
+                    for c in ti.static(live_grads(l)):
+                        sums[c, j] += share[c]
+                ey, qy = ey * qy, qy * m
         acc = ti.Vector([0.0] * GOUT, dt=real)
-        inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey, qy, m = box(x0, x1, y0, y1, u, v, gd[G_CULL], gd[G_R2D])
-        for py in range(ry0, ry1 + 1):
-            ex, qx = ex0, qx0
-            row = pixel_row(l, py, width, height)
-            for px in range(rx0, rx1 + 1):
-                e, ex, qx = step(recur, ex, qx, ey, m, px - u, py - v, inv)
-                a = ti.min(ALPHA_MAX, o * e)
-                if a >= ALPHA_MIN:
-                    bs = bstate[row + px]
-                    if kl < bs[B_LAST]:
-                        depth = ti.static(l == 0 and has_depth)
-                        bs, acc = pair_grad(bs, gd, e, o * e, a, px - u, py - v, acc, depth)
-                        bstate[row + px] = bs
-            ey, qy = ey * qy, qy * m
+        for c in ti.static(live_grads(l)):
+            for j in ti.static(range(LANES)):
+                acc[c] += sums[c, j]
         return finish(acc, inv, gd[G_R2D])
 
     @ti.func
@@ -169,10 +178,9 @@ def backward_kernel(cfg: KernelConfig):
                     e = ti.exp(-(dx * dx + dy * dy) * inv)
                     a = ti.min(ALPHA_MAX, gd[G_OPACITY] * e)
                     if a >= ALPHA_MIN:
-                        acc = ti.Vector([0.0] * GOUT, dt=real)
                         depth = ti.static(l == 0 and has_depth)
-                        bs, acc = pair_grad(bs, gd, e, gd[G_OPACITY] * e, a, dx, dy, acc, depth)
-                        g_out[l, g] += finish(acc, inv, gd[G_R2D])
+                        bs, share = pair_grad(bs, gd, e, gd[G_OPACITY] * e, a, dx, dy, True, depth)
+                        g_out[l, g] += finish(share, inv, gd[G_R2D])
 
     @ti.kernel
     def backward(
@@ -191,7 +199,6 @@ def backward_kernel(cfg: KernelConfig):
         g_alpha: arr3,  # (L,H,W) dL/d alpha
         g_depth: arr2,  # (H,W) dL/d depth (ignored without the colour layer)
         rect: ivec4,  # (N,4) tile rectangles from project
-        bstate: bvec,  # scratch (L*H*W,) flat (CPU path)
         g_out: ovec,
     ):  # out (L,N) zeroed
         if ti.static(not cfg.gpu):
@@ -201,10 +208,13 @@ def backward_kernel(cfg: KernelConfig):
                 if task < n_tasks:  # a layer and row band of a tile (raster_common.RasterFuncs)
                     lay, t, x0, x1, y0, y1 = rf.band_of(task, rows, tiles_x, width, height)
                     start, end = tile_start[t], tile_start[t + 1]
+                    planes = [ti.Vector([0.0] * rf.n_plane, dt=real) for _ in ti.static(range(BSTATE))]
                     n_live = 0  # pairs in front of the deepest stop: later ones touch no pixel
                     for py, px in ti.ndrange((y0, y1), (x0, x1)):
                         bs = pixel_bstate(state, g_vals, g_alpha, g_depth, lay, py, px, width, height)
-                        bstate[pixel_row(lay, py, width, height) + px] = bs
+                        i = rf.plane_index(py - y0, px - x0)
+                        for c in ti.static(range(BSTATE)):
+                            planes[c][i] = bs[c]
                         n_live = ti.max(n_live, ti.min(ti.cast(bs[B_LAST], ti.i32), end - start))
                     for kk in range(n_live):
                         k = start + n_live - 1 - kk  # back to front
@@ -213,7 +223,7 @@ def backward_kernel(cfg: KernelConfig):
                         for l in ti.static(range(layers)):  # static: depth is compiled per layer
                             if l == lay and touches_rows(gd, y0, y1):
                                 g = pairs[k]
-                                acc = band_grads(gd, kl, l, x0, x1, y0, y1, width, height, bstate)
+                                acc = band_grads(gd, kl, l, x0, x1, y0, y1, planes)
                                 store_grads(acc, g, gd, l, y0, y1, height, rect, g_out)
         else:
             ti.loop_config(block_dim=block)

@@ -5,16 +5,21 @@ Two paths, chosen by `ti.static(cfg.gpu)` in each kernel:
   tile (`band_rows`, see config.MIN_CPU_TASKS) that walks the tile's Gaussians and touches only
   the pixels inside each one's culling box, with the Gaussian evaluated by a separable
   recurrence (`box`). A per-pixel loop over the whole list evaluates ~14x more exponentials than
-  contribute for the one-pixel Gaussians of a SLAM map.
+  contribute for the one-pixel Gaussians of a SLAM map. A task keeps its band's pixel state in
+  local planes (one per state slot, rows `stride` = tile + LANES apart, so that a window of
+  LANES columns from any column of the tile stays inside its row) and does a box row LANES
+  columns at a time (`window`, `lanes_of_row`): the lanes outside the box or past their pixel's
+  stop are masked by selects, no branch, so LLVM's loop vectoriser makes one AVX2 operation of
+  each step. An ndarray cannot take that place: Taichi reloads its data pointer after every
+  store, which keeps a loop over it scalar.
 - GPU: one thread per pixel, one block per tile (`RasterFuncs.pixel_of`); each thread walks its
   tile's list. Compile-clean by construction; it also runs on the CPU backend, which is how the
   tests check it.
 
-Per-pixel state is one vector per layer and pixel (config.FSTATE / BSTATE): a vector ndarray
-element costs one address computation, where each scalar access costs its own (10x in the inner
-loop, measured). The state arrays are flat, (L*H*W,) with index `pixel_row(l, py) + px`, so that
-the inner loop adds px to a per-row base (5-8% faster than 3-D indexing, measured). Layer slots:
-see project.py. Both paths test alpha >= 1/255 exactly; the culling box only bounds where to look.
+The forward's result is one vector per layer and pixel (config.FSTATE), in a flat (L*H*W,)
+array with index `pixel_row(l, py) + px`; a pixel's backward state (config.BSTATE) is a vector
+in the GPU path and the band's planes in the CPU path. Layer slots: see project.py. Both paths
+test alpha >= 1/255 exactly; the culling box only bounds where to look.
 The per-Gaussian records (config.GDATA) arrive in pair order (jobs.py gathers them after
 binning), so each task reads its tile's records one after another.
 """
@@ -24,7 +29,8 @@ from typing import NamedTuple
 
 import taichi as ti
 
-from panotaichi.kernels.config import G_CULL, G_V, MIN_CPU_TASKS, RECUR_MIN_R, KernelConfig
+from panotaichi.kernels.config import G_CULL, G_V, LANES, MIN_CPU_TASKS, RECUR_MIN_R, KernelConfig
+from panotaichi.kernels.project import real_type
 from panotaichi.kernels.tasks import spread
 
 
@@ -59,15 +65,6 @@ def box(x0, x1, y0, y1, u, v, reach, r):
         ey0, qy0 = ti.exp(-dy * dy * inv), ti.exp(-(2.0 * dy + 1.0) * inv)
         m = ti.exp(-2.0 * inv)
     return inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey0, qy0, m
-
-
-@ti.func
-def step(recur, ex, qx, ey, m, dx, dy, inv):
-    """The Gaussian at the next pixel of a row of `box`: (e, ex, qx) after stepping one column."""
-    e = ex * ey
-    if not recur:
-        e = ti.exp(-(dx * dx + dy * dy) * inv)
-    return e, ex * qx, qx * m
 
 
 @ti.func
@@ -106,13 +103,17 @@ class RasterFuncs(NamedTuple):
     n_tasks: object  # (n_tiles, rows) -> CPU tasks
     band_of: object  # CPU: task -> (layer, tile, x0, x1, y0, y1)
     pixel_of: object  # GPU: thread -> (tile, px, py)
+    window: object  # CPU: a box row's window of LANES columns
+    lanes_of_row: object  # CPU: the Gaussian on a window's lanes in one row, as a factor
+    plane_index: object  # CPU: (py, px) - (y0, x0) -> index in a band's planes
+    n_plane: int  # CPU: entries of one plane, tile * stride
 
 
 @functools.lru_cache(maxsize=None)
 def raster_funcs(cfg: KernelConfig) -> RasterFuncs:
-    """The ti.funcs of the task layout, specialised on cfg's tile side and layer count."""
-    tile, layers = cfg.tile, n_layers(cfg)
-    block = tile * tile
+    """The ti.funcs of the task layout, specialised on cfg's tile side, layer count and dtype."""
+    tile, layers, real = cfg.tile, n_layers(cfg), real_type(cfg)
+    block, stride = tile * tile, tile + LANES
 
     @ti.func
     def n_tasks(n_tiles, rows):
@@ -138,4 +139,37 @@ def raster_funcs(cfg: KernelConfig) -> RasterFuncs:
         t, j = idx // block, idx % block
         return t, (t % tiles_x) * tile + j % tile, (t // tiles_x) * tile + j // tile
 
-    return RasterFuncs(n_tasks, band_of, pixel_of)
+    @ti.func
+    def plane_index(dy, dx):
+        """CPU path: the entry of a band's planes for pixel (y0 + dy, x0 + dx); dy is clamped to
+        the tile, which lets LLVM prove a window's lanes consecutive."""
+        return ti.min(ti.max(dy, 0), tile - 1) * stride + dx
+
+    @ti.func
+    def window(w, rx0, rx1, x0, u, ex, qx, m):
+        """CPU path: window w of a box's columns [rx0, rx1] (`box`), LANES columns from
+        wx = rx0 + w * LANES. Returns the Gaussian's column factors exl and offsets dxl = px - u
+        per lane, the recurrence (ex, qx) advanced past the window, the last lane inside the box
+        (lanes j <= cols are) and the window's first column in the band's planes."""
+        wx = rx0 + w * LANES
+        exl, dxl = ti.Vector([0.0] * LANES, dt=real), ti.Vector([0.0] * LANES, dt=real)
+        for j in ti.static(range(LANES)):
+            exl[j], dxl[j] = ex, wx + j - u
+            ex, qx = ex * qx, qx * m
+        return exl, dxl, ex, qx, rx1 - wx, ti.min(ti.max(wx - x0, 0), tile - 1)
+
+    @ti.func
+    def lanes_of_row(exl, dxl, ey, dy, recur, inv, direct: ti.template()):
+        """CPU path: the factor f such that the Gaussian on lane j of a window's row with factor ey
+        and offset dy = py - v is exl[j] * f, or direct[j] * f where the recurrence is off (`box`):
+        then `direct` gets the direct exponentials. The lane loop multiplies, so that exl reaches
+        it as written once per window, not as eight scalar stores per row (which stall its
+        vector load)."""
+        f = ey
+        if not recur:
+            for j in ti.static(range(LANES)):
+                direct[j] = ti.exp(-(dxl[j] * dxl[j] + dy * dy) * inv)
+            f = 1.0
+        return f
+
+    return RasterFuncs(n_tasks, band_of, pixel_of, window, lanes_of_row, plane_index, tile * stride)

@@ -11,10 +11,11 @@ import functools
 
 import taichi as ti
 
-from panotaichi.kernels.config import ALPHA_MAX, ALPHA_MIN, F_LAST, F_T, FSTATE, GDATA, NOT_STOPPED, T_MIN
+from panotaichi.kernels.config import ALPHA_MAX, ALPHA_MIN, F_ALPHA, F_C0, F_C1, F_C2, F_DEPTH, F_LAST, F_T, FSTATE
+from panotaichi.kernels.config import GDATA, LANES, NOT_STOPPED, T_MIN
 from panotaichi.kernels.config import G_C0, G_C1, G_C2, G_CULL, G_OPACITY, G_R2D, G_U, G_V, G_Z, KernelConfig
 from panotaichi.kernels.project import real_type
-from panotaichi.kernels.raster_common import box, n_layers, pixel_row, raster_funcs, step, touches_rows
+from panotaichi.kernels.raster_common import box, n_layers, pixel_row, raster_funcs, touches_rows
 from panotaichi.kernels.tasks import task_of
 
 
@@ -27,10 +28,12 @@ def forward_kernel(cfg: KernelConfig):
     iarr1 = ti.types.ndarray(dtype=ti.i32, ndim=1)
     layers, rf, block = n_layers(cfg), raster_funcs(cfg), cfg.tile * cfg.tile
 
+    fresh = (1.0, 0.0, 0.0, 0.0, 0.0, 0.0, NOT_STOPPED)  # a pixel before any Gaussian: T = 1, sums 0, open
+
     @ti.func
     def fresh_state():
-        """A pixel before any Gaussian: T = 1, sums 0, not stopped."""
-        return ti.Vector([1.0, 0.0, 0.0, 0.0, 0.0, 0.0, NOT_STOPPED], dt=real)
+        """A pixel before any Gaussian (`fresh`)."""
+        return ti.Vector(fresh, dt=real)
 
     @ti.func
     def contrib(gd):
@@ -39,34 +42,45 @@ def forward_kernel(cfg: KernelConfig):
         return ti.Vector([0.0, gd[G_C0], gd[G_C1], gd[G_C2], 1.0, gd[G_Z], 0.0], dt=real)
 
     @ti.func
-    def splat_band(gd, kl, lay, x0, x1, y0, y1, width, height, n_open, row_open: ti.template(), state: ti.template()):
+    def splat_band(gd, kl, x0, x1, y0, y1, n_open, row_open: ti.template(), planes: ti.template()):
         """CPU path: Gaussian gd (tile-local index kl) over the band's pixels in its box, each
         pixel that has not stopped before it; a row whose pixels have all stopped is skipped.
-        Returns n_open, the band's pixels still open, less those that stop at it; row_open
-        (tile,) holds the same count per row of the band."""
-        u, v, o = gd[G_U], gd[G_V], gd[G_OPACITY]
-        add = contrib(gd)
-        inv, recur, rx0, rx1, ry0, ry1, ex0, qx0, ey, qy, m = box(x0, x1, y0, y1, u, v, gd[G_CULL], gd[G_R2D])
-        for py in range(ry0, ry1 + 1):
-            if row_open[py - y0] > 0:
-                ex, qx = ex0, qx0
-                row = pixel_row(lay, py, width, height)
-                for px in range(rx0, rx1 + 1):
-                    e, ex, qx = step(recur, ex, qx, ey, m, px - u, py - v, inv)
-                    a = ti.min(ALPHA_MAX, o * e)
-                    if a >= ALPHA_MIN:
-                        st = state[row + px]
-                        if kl < st[F_LAST]:
-                            tn = st[F_T] * (1.0 - a)
-                            if tn < T_MIN:
-                                st[F_LAST] = kl
-                                n_open -= 1
-                                row_open[py - y0] -= 1
-                            else:
-                                st += (a * st[F_T]) * add
-                                st[F_T] = tn
-                            state[row + px] = st
-            ey, qy = ey * qy, qy * m
+        The state is the band's planes (one per FSTATE slot, raster_common.py), a box row LANES
+        columns at a time, the pixels outside the box or stopped before it masked. Returns
+        n_open, the band's pixels still open, less those that stop at it; row_open (tile,) holds
+        the same count per row of the band."""
+        u, v, o, z = gd[G_U], gd[G_V], gd[G_OPACITY], gd[G_Z]
+        c0, c1, c2 = gd[G_C0], gd[G_C1], gd[G_C2]
+        inv, recur, rx0, rx1, ry0, ry1, ex, qx, ey0, qy0, m = box(x0, x1, y0, y1, u, v, gd[G_CULL], gd[G_R2D])
+        direct = ti.Vector([0.0] * LANES, dt=real)
+        for w in range((rx1 - rx0 + LANES) // LANES):
+            exl, dxl, ex, qx, cols, col0 = rf.window(w, rx0, rx1, x0, u, ex, qx, m)
+            ey, qy = ey0, qy0
+            for py in range(ry0, ry1 + 1):
+                if row_open[py - y0] > 0:
+                    f = rf.lanes_of_row(exl, dxl, ey, py - v, recur, inv, direct)
+                    base = rf.plane_index(py - y0, col0)
+                    stops = 0
+                    for j in range(LANES):  # a loop, not ti.static: LLVM's loop vectoriser takes it whole
+                        i = base + j
+                        a = ti.min(ALPHA_MAX, o * ti.select(recur, exl[j], direct[j]) * f)
+                        t = planes[F_T][i]
+                        ok = (a >= ALPHA_MIN) & (kl < planes[F_LAST][i]) & (j <= cols)  # &, not and: no branch
+                        tn = t * (1.0 - a)
+                        stop = ok & (tn < T_MIN)
+                        go = ok & ~stop
+                        wt = ti.select(go, a * t, 0.0)
+                        planes[F_LAST][i] = ti.select(stop, kl, planes[F_LAST][i])
+                        planes[F_T][i] = ti.select(go, tn, t)
+                        planes[F_C0][i] += wt * c0
+                        planes[F_C1][i] += wt * c1
+                        planes[F_C2][i] += wt * c2
+                        planes[F_ALPHA][i] += wt
+                        planes[F_DEPTH][i] += wt * z
+                        stops += ti.select(stop, 1, 0)
+                    n_open -= stops
+                    row_open[py - y0] -= stops
+                ey, qy = ey * qy, qy * m
         return n_open
 
     @ti.func
@@ -112,8 +126,7 @@ def forward_kernel(cfg: KernelConfig):
                 if task < n_tasks:  # a layer and row band of a tile (raster_common.RasterFuncs)
                     lay, t, x0, x1, y0, y1 = rf.band_of(task, rows, tiles_x, width, height)
                     start, end = tile_start[t], tile_start[t + 1]
-                    for py, px in ti.ndrange((y0, y1), (x0, x1)):
-                        state[pixel_row(lay, py, width, height) + px] = fresh_state()
+                    planes = [ti.Vector([v] * rf.n_plane, dt=real) for v in ti.static(fresh)]
                     # The band is finished once all its pixels have stopped (opaque maps).
                     n_open = (x1 - x0) * (y1 - y0)
                     row_open = ti.Vector([0] * cfg.tile, dt=ti.i32)
@@ -124,8 +137,11 @@ def forward_kernel(cfg: KernelConfig):
                         kl = ti.cast(k - start, real)
                         gd = gdata[lay, k]
                         if touches_rows(gd, y0, y1):
-                            n_open = splat_band(gd, kl, lay, x0, x1, y0, y1, width, height, n_open, row_open, state)
+                            n_open = splat_band(gd, kl, x0, x1, y0, y1, n_open, row_open, planes)
                         k += 1
+                    for py, px in ti.ndrange((y0, y1), (x0, x1)):
+                        i = rf.plane_index(py - y0, px - x0)
+                        state[pixel_row(lay, py, width, height) + px] = ti.Vector([p[i] for p in planes], dt=real)
         else:
             ti.loop_config(block_dim=block)
             for idx in range((tile_start.shape[0] - 1) * block):
