@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from panotaichi.kernels import render, render_dense
-from panotaichi.kernels.config import KernelConfig
+from panotaichi.kernels.config import LANES, RECUR_MIN_R, KernelConfig
 from panotaichi.kernels.raster_common import band_rows
 from tests.helpers.kernel_scenes import (
     NAMES,
@@ -204,8 +204,6 @@ def test_cpu_lane_windows_wide_boxes_and_sub_pixel_gaussians_match_twin():
     """The CPU kernels do a box row LANES columns at a time: boxes several windows wide, boxes
     that end inside a window, and sub-pixel Gaussians (the direct exponential) in one scene, the
     forward and every gradient against the twin."""
-    from panotaichi.kernels.config import LANES, RECUR_MIN_R
-
     tensors, K = make_scene(500, seed=5, z=(0.25, 5.0), radius=(0.01, 0.15))
     m, r = tensors[0], tensors[2]
     r2d = float(K[0, 0]) * r / m[:, 2]  # screen radius, pixels
